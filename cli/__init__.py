@@ -1,0 +1,1 @@
+"""The `ltdata` command-line app (installed as the `ltdata_cli` package)."""

@@ -1,0 +1,159 @@
+"""Tabular raw files (Parquet, CSV, JSON Lines, MCAP) -> named numpy columns, and time units.
+
+Readers turn library exceptions into `RejectError`s that name the file and the reason.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from ..errors import RejectError
+from ..schema import NS_PER_S, TIME_UNITS, Reason
+
+STAGE = "ingest"
+
+
+def read_table(path: Path, fmt: str, *, topic: str = "") -> pa.Table:
+    if not path.exists():
+        raise RejectError(STAGE, str(path), "", Reason.MISSING_FILE, "file not found")
+    try:
+        if fmt == "parquet":
+            import pyarrow.parquet as pq
+
+            return pq.read_table(path)
+        if fmt == "csv":
+            import pyarrow.csv as pcsv
+
+            return pcsv.read_csv(path)
+        if fmt == "jsonl":
+            import pyarrow.json as pjson
+
+            return pjson.read_json(path)
+        if fmt == "mcap":
+            return _read_mcap(path, topic)
+    except RejectError:
+        raise
+    except (pa.ArrowInvalid, OSError, ValueError, KeyError, EOFError) as exc:
+        raise RejectError(STAGE, str(path), "", Reason.UNREADABLE, f"cannot read {fmt}: {exc}") from None
+    raise RejectError(STAGE, str(path), "", Reason.UNREADABLE, f"unknown table format {fmt!r}")
+
+
+def _flatten(prefix: str, value: Any, out: dict[str, Any]) -> None:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
+    elif hasattr(value, "__slots__") and not isinstance(value, (str, bytes)):
+        for k in value.__slots__:
+            _flatten(f"{prefix}.{k}" if prefix else k, getattr(value, k), out)
+    elif isinstance(value, (int, float, bool, np.integer, np.floating)):
+        out[prefix] = float(value)
+
+
+def _read_mcap(path: Path, topic: str) -> pa.Table:
+    """One topic of an MCAP file; JSON and ROS 2 (CDR) messages; the message log time is `time` (ns).
+
+    Nested fields become dotted columns (``pose.position.x``).
+    """
+    try:
+        from mcap.reader import make_reader
+    except ImportError:  # pragma: no cover - depends on the optional extra
+        raise RejectError(STAGE, str(path), "", Reason.UNREADABLE, "MCAP logs need `pip install ltdata[mcap]`") from None
+    decoders = []
+    try:
+        from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+
+        decoders.append(Ros2DecoderFactory())
+    except ImportError:  # pragma: no cover
+        pass
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=decoders)
+        summary = reader.get_summary()
+        topics = sorted({ch.topic for ch in summary.channels.values()}) if summary else []
+        if not topic:
+            if len(topics) != 1:
+                raise RejectError(
+                    STAGE, str(path), "", Reason.MISSING_COLUMN,
+                    f"MCAP holds topics {topics}; name one with robot_log.mcap_topic (or the manifest's robot_log.topic)",
+                )
+            topic = topics[0]
+        elif topics and topic not in topics:
+            raise RejectError(STAGE, str(path), "", Reason.MISSING_COLUMN, f"topic {topic!r} not in MCAP (has {topics})")
+        rows: list[dict[str, Any]] = []
+        times: list[int] = []
+        for schema, channel, message in reader.iter_messages(topics=[topic]):
+            if channel.message_encoding == "json":
+                decoded = json.loads(message.data)
+            elif channel.message_encoding == "cdr":
+                decoded = next(d for d in decoders).decoder_for("cdr", schema)(message.data)
+            else:
+                raise RejectError(STAGE, str(path), f"message {len(rows)}", Reason.UNREADABLE, f"unsupported message encoding {channel.message_encoding!r}")
+            flat: dict[str, Any] = {}
+            _flatten("", decoded, flat)
+            rows.append(flat)
+            times.append(message.log_time)
+    keys = sorted({k for r in rows for k in r})
+    cols = {"time": pa.array(times, pa.int64())}
+    for k in keys:
+        if k != "time":
+            cols[k] = pa.array([r.get(k, np.nan) for r in rows], pa.float64())
+    return pa.table(cols)
+
+
+def column(table: pa.Table, name: str, path: Path) -> np.ndarray:
+    if name not in table.column_names:
+        raise RejectError(STAGE, str(path), "", Reason.MISSING_COLUMN, f"required column {name!r} missing (has {table.column_names})")
+    col = table.column(name)
+    if pa.types.is_integer(col.type):
+        return col.to_numpy(zero_copy_only=False).astype(np.int64, copy=False)
+    if pa.types.is_floating(col.type) or pa.types.is_boolean(col.type):
+        return col.to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
+    if pa.types.is_timestamp(col.type):
+        return col.cast(pa.timestamp("ns")).cast(pa.int64()).to_numpy(zero_copy_only=False)
+    raise RejectError(STAGE, str(path), "", Reason.MISSING_COLUMN, f"column {name!r} is {col.type}, not numeric")
+
+
+def resolve_time_unit(raw: np.ndarray, unit: str, expected_hz: float, path: Path, what: str) -> str:
+    """The unit of a time column: as declared, or for `auto` the one giving a rate near `expected_hz`."""
+    if unit != "auto":
+        return unit
+    diffs = np.diff(raw.astype(np.float64))
+    diffs = diffs[diffs > 0]
+    if diffs.size == 0:
+        raise RejectError(STAGE, str(path), what, Reason.IMPLAUSIBLE_TIME_UNIT, "cannot infer the time unit from fewer than two increasing times")
+    step = float(np.median(diffs))
+    rates = {u: 1.0 / (step * scale) for u, scale in TIME_UNITS.items()}
+    fits = [u for u, r in rates.items() if expected_hz / 4 <= r <= expected_hz * 4]
+    if len(fits) != 1:
+        shown = ", ".join(f"{u}: {r:.3g} Hz" for u, r in rates.items())
+        raise RejectError(
+            STAGE, str(path), what, Reason.IMPLAUSIBLE_TIME_UNIT,
+            f"no time unit gives a rate near the expected {expected_hz:g} Hz ({shown}); declare time_unit",
+        )
+    return fits[0]
+
+
+def to_ns(raw: np.ndarray, unit: str) -> np.ndarray:
+    if unit == "ns" and raw.dtype.kind in "iu":
+        return raw.astype(np.int64)
+    scale = TIME_UNITS[unit] * NS_PER_S
+    if raw.dtype.kind in "iu" and float(scale).is_integer():
+        return raw.astype(np.int64) * int(scale)
+    return np.rint(raw.astype(np.float64) * scale).astype(np.int64)
+
+
+def check_times(t: np.ndarray, path: Path, what: str) -> None:
+    """Strictly increasing times, or a reject that names the first bad record."""
+    d = np.diff(t)
+    bad = np.flatnonzero(d <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        reason = Reason.DUPLICATE_TIME if d[bad[0]] == 0 else Reason.NON_MONOTONIC_TIME
+        raise RejectError(
+            STAGE, str(path), f"{what} row {i}", reason,
+            f"time {t[i]} follows {t[i - 1]} ({int(bad.size)} such rows); times must strictly increase",
+        )

@@ -1,0 +1,540 @@
+"""`ltdata ingest`: raw collect episodes -> synced control-rate steps in the store.
+
+Per episode (a pure function of inputs and config, run by the executor): read the manifest and
+robot log, demux every video for its PTS (no pixels), fit each camera's frame clock, place frames
+at capture = clock - latency, align on the tick grid, and write the episode directory atomically.
+With ``camera.latency = "auto"`` a pre-pass decodes each camera once at low resolution to
+estimate the latency (cached in the store); per-episode estimates that are not confident fall
+back to the median of the confident ones of the same robot and camera, then to the configured
+default. A final step merges episode rows, runs and rejects.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pyarrow as pa
+
+from .. import schema
+from ..config import Pipeline
+from ..errors import LtdataError, RejectError
+from ..executor import Executor, LocalExecutor
+from ..schema import NS_PER_S, Reason, Reject
+from ..sources.raw import HARDWARE_TIME, RECEIVE_TIME, CameraSpec, RawEpisode, discover_episodes, read_manifest
+from ..sources.robot_log import RobotLog, load_robot_log
+from ..sources.tables import check_times, column, read_table, resolve_time_unit, to_ns
+from ..sources.video import VideoInfo, probe_video
+from ..store import (
+    EPISODE_META,
+    EPISODES_FILE,
+    FRAME_SCHEMA,
+    RUNS_FILE,
+    FrameSource,
+    Store,
+    StoreInfo,
+    atomic_write_json,
+    atomic_write_parquet,
+    fingerprint,
+    hash_file,
+    new_tmp_dir,
+    replace_dir,
+)
+from ..sync.align import Aligned, CameraTiming, StreamTiming, align
+from ..sync.clock import FrameClock, fit_frame_clock
+from ..sync.latency import LatencyEstimate, estimate_latency, motion_energy
+
+STAGE = "ingest"
+LOG_DIR = "ingest_log"  # one result file per raw episode directory (resume + merge)
+LATENCY_DIR = "latency"  # cached per-episode latency estimates
+log = logging.getLogger("ltdata.ingest")
+
+
+# ---------------------------------------------------------------------------- reading one episode
+
+
+@dataclass
+class CameraInput:
+    spec: CameraSpec
+    video: VideoInfo
+    receive_ns: np.ndarray
+    hardware_ns: np.ndarray | None
+    clock: FrameClock
+    unit: str
+
+
+@dataclass
+class EpisodeInput:
+    raw: RawEpisode
+    robot: RobotLog
+    cameras: list[CameraInput]
+    rejects: list[Reject] = field(default_factory=list)
+
+
+def _frame_times(cam: CameraSpec, video: VideoInfo, unit: str, rate_hz: float) -> tuple[np.ndarray, np.ndarray | None, str]:
+    if cam.frame_times is None:
+        if cam.start_time is None:
+            raise RejectError(STAGE, str(cam.path), "", Reason.BAD_MANIFEST,
+                              "camera has neither a frame_times sidecar nor a start_time for its PTS")
+        unit = "s" if unit == "auto" else unit
+        start = to_ns(np.asarray([cam.start_time]), unit)[0]
+        pts = video.pts_ns()
+        return start + (pts - pts[0]), None, unit
+    fmt = cam.frame_times.suffix.lstrip(".")
+    fmt = {"txt": "csv", "json": "jsonl", "ndjson": "jsonl"}.get(fmt, fmt)
+    table = read_table(cam.frame_times, fmt)
+    raw = column(table, RECEIVE_TIME, cam.frame_times)
+    if not np.all(np.isfinite(raw.astype(np.float64))):
+        i = int(np.flatnonzero(~np.isfinite(raw.astype(np.float64)))[0])
+        raise RejectError(STAGE, str(cam.frame_times), f"frame {i}", Reason.NON_FINITE, "receive time is NaN/inf")
+    if raw.size != video.n_frames:
+        raise RejectError(
+            STAGE, str(cam.frame_times), "", Reason.FRAME_COUNT_MISMATCH,
+            f"sidecar lists {raw.size} frame times but {cam.path.name} has {video.n_frames} frames",
+        )
+    unit = resolve_time_unit(raw, unit, rate_hz, cam.frame_times, RECEIVE_TIME)
+    receive = to_ns(raw, unit)
+    check_times(receive, cam.frame_times, "frame times")
+    hardware = None
+    if HARDWARE_TIME in table.column_names:
+        hw_raw = column(table, HARDWARE_TIME, cam.frame_times)
+        hardware = to_ns(hw_raw, resolve_time_unit(hw_raw, unit, rate_hz, cam.frame_times, HARDWARE_TIME))
+        check_times(hardware, cam.frame_times, "hardware times")
+    return receive, hardware, unit
+
+
+def read_episode(episode_dir: Path, pipeline: Pipeline) -> EpisodeInput:
+    raw = read_manifest(episode_dir)
+    robot = load_robot_log(raw.robot_log, pipeline.robot_log, raw.time_unit)
+    cameras = []
+    for spec in raw.cameras:
+        video = probe_video(spec.path)
+        receive, hardware, unit = _frame_times(spec, video, raw.time_unit or pipeline.camera.time_unit, pipeline.camera.rate_hz)
+        use_hw = hardware if pipeline.camera.hardware_clock else None
+        clock = fit_frame_clock(receive, pipeline.camera.rate_hz, use_hw)
+        cameras.append(CameraInput(spec, video, receive, hardware, clock, unit))
+    return EpisodeInput(raw, robot, cameras, list(robot.rejects))
+
+
+# ---------------------------------------------------------------------------- latency pre-pass
+
+
+def _estimate_camera(ep: EpisodeInput, cam: CameraInput, pipeline: Pipeline) -> LatencyEstimate:
+    motion = motion_energy(cam.spec.path, cam.video.pts, cam.clock.clock_ns, cam.clock.slots, pipeline.latency_estimation)
+    return estimate_latency(motion, ep.robot.time_ns, ep.robot.effector, cam.clock.period_ns / 1e9, pipeline.latency_estimation)
+
+
+def _input_hashes(raw: RawEpisode) -> list[str]:
+    return [f"{p.name}:{hash_file(p)}" if p.exists() else f"{p.name}:missing" for p in raw.input_files()]
+
+
+@dataclass(frozen=True)
+class LatencyTask:
+    episode_dir: Path
+    pipeline: Pipeline
+    store_root: Path
+
+
+def latency_prepass(task: LatencyTask) -> dict[str, Any]:
+    """Estimate (or reuse the cached estimate of) each camera's latency for one raw episode."""
+    try:
+        raw = read_manifest(task.episode_dir)
+    except RejectError:
+        return {}
+    fp = fingerprint({"latency": task.pipeline.latency_estimation.__dict__, "camera": task.pipeline.camera.__dict__,
+                      "robot_log": task.pipeline.robot_log.__dict__}, _input_hashes(raw))
+    cache = task.store_root / LATENCY_DIR / f"{raw.episode_id}.json"
+    if cache.exists():
+        cached = json.loads(cache.read_text())
+        if cached.get("fingerprint") == fp:
+            return cached
+    try:
+        ep = read_episode(task.episode_dir, task.pipeline)
+        cams = {}
+        curves = {}
+        for cam in ep.cameras:
+            est = _estimate_camera(ep, cam, task.pipeline)
+            cams[cam.spec.name] = est.summary()
+            curves[cam.spec.name] = {"lags_s": est.lags_s.tolist(), "corr": est.corr.tolist()}
+    except RejectError:
+        return {}  # the sync pass reports the problem
+    result = {"episode_id": raw.episode_id, "robot_id": raw.robot_id, "fingerprint": fp, "cameras": cams, "curves": curves}
+    atomic_write_json(cache, result)
+    return result
+
+
+@dataclass(frozen=True)
+class LatencyChoice:
+    latency_s: float
+    method: str  # configured | estimated | aggregate | fallback
+    spread_s: float | None = None
+    estimate_s: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"latency_s": self.latency_s, "method": self.method, "spread_s": self.spread_s, "estimate_s": self.estimate_s}
+
+
+def choose_latencies(estimates: list[dict[str, Any]], default_s: float) -> dict[str, dict[str, LatencyChoice]]:
+    """Per episode and camera: its own confident estimate, else the robot/camera aggregate, else the default."""
+    pools: dict[tuple[str, str], list[float]] = {}
+    for est in estimates:
+        for cam, e in est.get("cameras", {}).items():
+            if e["confident"]:
+                pools.setdefault((est["robot_id"], cam), []).append(e["latency_s"])
+    choice: dict[str, dict[str, LatencyChoice]] = {}
+    for est in estimates:
+        per_cam = {}
+        for cam, e in est.get("cameras", {}).items():
+            pool = pools.get((est["robot_id"], cam), [])
+            own = e["latency_s"] if e["latency_s"] == e["latency_s"] else None
+            if e["confident"]:
+                per_cam[cam] = LatencyChoice(e["latency_s"], "estimated", e["spread_s"], own)
+            elif pool:
+                per_cam[cam] = LatencyChoice(float(np.median(pool)), "aggregate", e["spread_s"], own)
+            else:
+                per_cam[cam] = LatencyChoice(default_s, "fallback", e["spread_s"], own)
+        choice[est["episode_id"]] = per_cam
+    return choice
+
+
+# ---------------------------------------------------------------------------- sync one episode
+
+
+@dataclass(frozen=True)
+class SyncTask:
+    episode_dir: Path
+    pipeline: Pipeline
+    store_root: Path
+    latencies: dict[str, LatencyChoice] | None  # None: the configured latency
+    qa_plots: bool = True
+    curves: dict[str, Any] | None = None
+
+
+def _steps_table(episode_id: str, aligned: Aligned) -> pa.Table:
+    n = aligned.n_steps
+
+    def vec(a: np.ndarray) -> pa.Array:
+        return pa.FixedSizeListArray.from_arrays(pa.array(a.astype(np.float64).ravel()), 2)
+
+    cols: dict[str, pa.Array] = {
+        "episode_id": pa.array([episode_id] * n, pa.string()),
+        "run": pa.array(aligned.run, pa.int32()),
+        "step": pa.array(aligned.step, pa.int32()),
+        "tick": pa.array(aligned.tick, pa.int64()),
+        "time_ns": pa.array(aligned.time_ns, pa.int64()),
+        schema.EFFECTOR.store: vec(aligned.effector),
+        schema.EFFECTOR_TARGET.store: vec(aligned.target),
+        schema.ACTION.store: vec(aligned.action),
+    }
+    for name, values in aligned.extra.items():
+        cols[f"extra.{name}"] = pa.array(values, pa.float64())
+    for cam in aligned.frame_index:
+        cols[schema.frame_index_col(cam)] = pa.array(aligned.frame_index[cam], pa.int64())
+        cols[schema.capture_col(cam)] = pa.array(aligned.capture_ns[cam], pa.int64())
+        cols[schema.offset_col(cam)] = pa.array(aligned.offset_ns[cam], pa.int64())
+    return pa.table(cols)
+
+
+def _frame_table(cam: CameraInput, latency_ns: int) -> pa.Table:
+    n = cam.video.n_frames
+    return pa.Table.from_arrays(
+        [
+            pa.array(np.arange(n, dtype=np.int64)),
+            pa.array(cam.video.pts),
+            pa.array(cam.video.video_time_s()),
+            pa.array(cam.clock.slots),
+            pa.array(cam.receive_ns),
+            pa.array(cam.clock.clock_ns),
+            pa.array(cam.clock.clock_ns - latency_ns),
+            pa.nulls(n, pa.int64()),
+        ],
+        schema=FRAME_SCHEMA,
+    )
+
+
+def _result_path(store_root: Path, key: str) -> Path:
+    return store_root / LOG_DIR / f"{key}.json"
+
+
+def sync_episode(task: SyncTask) -> dict[str, Any]:
+    """Ingest one raw episode; returns its merge record (also saved for resumes)."""
+    pipeline = task.pipeline
+    key = task.episode_dir.name
+    try:
+        raw = read_manifest(task.episode_dir)
+        key = raw.episode_id
+        lat_cfg = {c: v.to_dict() for c, v in (task.latencies or {}).items()}
+        fp = fingerprint({"pipeline": pipeline.to_dict(), "latency": lat_cfg, "qa": task.qa_plots}, _input_hashes(raw))
+    except RejectError as exc:
+        return {"key": key, "status": "rejected", "rejects": [exc.reject.to_dict()], "fingerprint": None, "resumed": False}
+
+    result_path = _result_path(task.store_root, key)
+    if result_path.exists():
+        prev = json.loads(result_path.read_text())
+        ep_ok = prev.get("status") != "ok" or (task.store_root / "episodes" / key / EPISODE_META).exists()
+        if prev.get("fingerprint") == fp and prev.get("raw_dir") == str(task.episode_dir) and ep_ok:
+            return {**prev, "resumed": True}
+
+    try:
+        record = _sync(task, raw, fp)
+    except RejectError as exc:
+        record = {"key": key, "episode_id": raw.episode_id, "raw_dir": str(task.episode_dir), "status": "rejected",
+                  "rejects": [exc.reject.to_dict()], "fingerprint": fp}
+        stale = task.store_root / "episodes" / key
+        if stale.exists():
+            shutil.rmtree(stale)
+    atomic_write_json(result_path, record)
+    return {**record, "resumed": False}
+
+
+def _sync(task: SyncTask, raw: RawEpisode, fp: str) -> dict[str, Any]:
+    pipeline = task.pipeline
+    ep = read_episode(task.episode_dir, pipeline)
+    rejects = list(ep.rejects)
+    cam_period = 1e9 / pipeline.camera.rate_hz
+    tol = int(pipeline.sync.frame_tolerance_s * NS_PER_S) if pipeline.sync.frame_tolerance_s > 0 else int(round(cam_period))
+    latencies: dict[str, LatencyChoice] = {}
+    timings = []
+    for cam in ep.cameras:
+        if task.latencies is None:
+            latencies[cam.spec.name] = LatencyChoice(pipeline.camera_latency(), "configured")
+        else:
+            latencies[cam.spec.name] = task.latencies.get(cam.spec.name, LatencyChoice(pipeline.camera.latency_default_s, "fallback"))
+        lat_ns = int(round(latencies[cam.spec.name].latency_s * NS_PER_S))
+        timings.append(CameraTiming(cam.spec.name, cam.clock.clock_ns - lat_ns))
+    robot = ep.robot
+    lo = max([int(robot.time_ns[0])] + [int(t.capture_ns[0]) for t in timings])
+    hi = min([int(robot.time_ns[-1])] + [int(t.capture_ns[-1]) for t in timings])
+    if hi < lo:
+        raise RejectError(STAGE, str(raw.manifest_path), "", Reason.NO_OVERLAP,
+                          f"robot log [{robot.time_ns[0]}, {robot.time_ns[-1]}] ns and camera capture times do not overlap")
+    streams = StreamTiming(robot.time_ns, robot.effector, robot.target, robot.extra, timings)
+    aligned = align(
+        streams,
+        pipeline.control_period_ns,
+        frame_choice=pipeline.sync.frame_choice,
+        frame_tolerance_ns=tol,
+        robot_gap_ns=int(pipeline.robot_log.gap_tolerance_s * NS_PER_S),
+        min_run_steps=pipeline.sync.min_run_steps,
+    )
+    if aligned.n_steps == 0:
+        raise RejectError(STAGE, str(raw.manifest_path), "", Reason.TOO_SHORT,
+                          f"no complete {pipeline.sync.control_rate_hz:g} Hz step in the {(hi - lo) / 1e9:.3f} s the streams share")
+    for d in aligned.dropped:
+        rejects.append(Reject(STAGE, str(raw.manifest_path), f"tick {d.tick} (t={d.time_ns} ns)", d.reason.value, d.detail))
+    for cam, choice in latencies.items():
+        if choice.method == "fallback":
+            rejects.append(Reject(STAGE, str(raw.manifest_path), f"camera {cam}", Reason.LATENCY_FALLBACK.value,
+                                  f"latency estimate not confident and no aggregate: used the default {choice.latency_s * 1e3:.0f} ms"))
+
+    store_root = task.store_root
+    final_dir = store_root / "episodes" / raw.episode_id
+    tmp = new_tmp_dir(final_dir.parent, raw.episode_id)
+    try:
+        atomic_write_parquet(tmp / "steps.parquet", _steps_table(raw.episode_id, aligned))
+        for cam in ep.cameras:
+            lat_ns = int(round(latencies[cam.spec.name].latency_s * NS_PER_S))
+            atomic_write_parquet(tmp / f"frames.{cam.spec.name}.parquet", _frame_table(cam, lat_ns))
+        runs = _run_rows(raw.episode_id, aligned)
+        meta = {
+            "episode_id": raw.episode_id,
+            "raw_dir": str(task.episode_dir),
+            "fingerprint": fp,
+            "control_rate_hz": pipeline.sync.control_rate_hz,
+            "metadata": raw.metadata(),
+            "primary_camera": raw.primary_camera.name,
+            "robot_log": {"path": str(robot.path), "rows": int(robot.time_ns.size), "time_unit": robot.unit,
+                          "extra_columns": sorted(robot.extra)},
+            "cameras": {
+                cam.spec.name: {
+                    "source": FrameSource("video", str(cam.spec.path.resolve()), cam.video.stream_index, cam.video.time_base,
+                                          width=cam.video.width, height=cam.video.height).to_dict(),
+                    "codec": cam.video.codec,
+                    "n_frames": cam.video.n_frames,
+                    "time_unit": cam.unit,
+                    "clock": cam.clock.summary(),
+                    "latency": latencies[cam.spec.name].to_dict(),
+                    "frame_tolerance_ns": tol,
+                }
+                for cam in ep.cameras
+            },
+            "counts": {"grid_ticks": aligned.grid_ticks, "steps": aligned.n_steps, "runs": aligned.n_runs,
+                       "dropped_steps": len(aligned.dropped)},
+            "runs": runs,
+        }
+        atomic_write_json(tmp / EPISODE_META, meta)
+        if task.qa_plots:
+            from ..sync.qa import sync_qa_png
+
+            sync_qa_png(tmp / "sync_qa.png", raw.episode_id, aligned, latencies, task.curves)
+        replace_dir(tmp, final_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    duration_s = (int(robot.time_ns[-1]) - int(robot.time_ns[0])) / 1e9
+    primary = raw.primary_camera.name
+    row = {
+        "episode_id": raw.episode_id,
+        "robot_id": raw.robot_id,
+        "operator": raw.operator,
+        "raw_dir": str(task.episode_dir),
+        "primary_camera": primary,
+        "cameras": [c.spec.name for c in ep.cameras],
+        "n_steps": aligned.n_steps,
+        "n_runs": aligned.n_runs,
+        "start_ns": int(aligned.time_ns[0]),
+        "end_ns": int(aligned.time_ns[-1]),
+        "duration_s": duration_s,
+        "latency_s": latencies[primary].latency_s,
+        "latency_method": latencies[primary].method,
+        "fingerprint": fp,
+        "metadata": json.dumps(raw.metadata(), sort_keys=True),
+    }
+    return {"key": raw.episode_id, "episode_id": raw.episode_id, "raw_dir": str(task.episode_dir), "status": "ok",
+            "fingerprint": fp, "row": row, "runs": runs, "rejects": [r.to_dict() for r in rejects], "duration_s": duration_s}
+
+
+def _run_rows(episode_id: str, aligned: Aligned) -> list[dict[str, Any]]:
+    rows = []
+    for r in range(aligned.n_runs):
+        sel = np.flatnonzero(aligned.run == r)
+        rows.append({"episode_id": episode_id, "run": r, "n_steps": int(sel.size), "first_tick": int(aligned.tick[sel[0]]),
+                     "start_ns": int(aligned.time_ns[sel[0]]), "end_ns": int(aligned.time_ns[sel[-1]])})
+    return rows
+
+
+# ---------------------------------------------------------------------------- the stage
+
+
+EPISODE_TABLE_SCHEMA = pa.schema([
+    ("episode_id", pa.string()), ("robot_id", pa.string()), ("operator", pa.string()), ("raw_dir", pa.string()),
+    ("primary_camera", pa.string()), ("cameras", pa.list_(pa.string())), ("n_steps", pa.int64()), ("n_runs", pa.int64()),
+    ("start_ns", pa.int64()), ("end_ns", pa.int64()), ("duration_s", pa.float64()), ("latency_s", pa.float64()),
+    ("latency_method", pa.string()), ("fingerprint", pa.string()), ("metadata", pa.string()),
+])
+RUN_TABLE_SCHEMA = pa.schema([
+    ("episode_id", pa.string()), ("run", pa.int64()), ("n_steps", pa.int64()), ("first_tick", pa.int64()),
+    ("start_ns", pa.int64()), ("end_ns", pa.int64()),
+])
+
+
+@dataclass
+class IngestReport:
+    store: Path
+    episodes: int
+    rejected_episodes: int
+    steps: int
+    hours: float
+    resumed: int
+    rejects: list[Reject]
+    latency_methods: dict[str, int]
+
+    def summary(self) -> dict[str, Any]:
+        return {"store": str(self.store), "episodes": self.episodes, "rejected_episodes": self.rejected_episodes,
+                "steps": self.steps, "hours": round(self.hours, 4), "resumed": self.resumed, "rejects": len(self.rejects),
+                "latency_methods": self.latency_methods}
+
+
+def ingest(
+    raw_dir: str | Path,
+    out: str | Path,
+    pipeline: Pipeline,
+    *,
+    executor: Executor | None = None,
+    strict: bool = False,
+    qa_plots: bool = True,
+    progress: Callable[[str, int, float], None] | None = None,
+) -> IngestReport:
+    """Ingest every raw episode under `raw_dir` into the store at `out`."""
+    raw_dir, out = Path(raw_dir).resolve(), Path(out)
+    if not raw_dir.is_dir():
+        raise LtdataError(f"{raw_dir}: raw directory not found")
+    executor = executor or LocalExecutor(1)
+    store = Store.create(out, StoreInfo(control_rate_hz=pipeline.sync.control_rate_hz, pipeline=pipeline.to_dict()))
+    dirs, problems = discover_episodes(raw_dir)
+    rejects: list[Reject] = [p.reject for p in problems]
+    if strict and rejects:
+        raise LtdataError(f"--strict: {rejects[0]}")
+
+    latencies: dict[str, dict[str, LatencyChoice]] | None = None
+    curves: dict[str, Any] = {}
+    if pipeline.camera_latency() is None:
+        estimates = []
+        for est in executor.map_unordered(latency_prepass, [LatencyTask(d, pipeline, store.root) for d in dirs]):
+            if est:
+                estimates.append(est)
+                curves[est["episode_id"]] = est.get("curves")
+            if progress:
+                progress("latency", 1, 0.0)
+        estimates.sort(key=lambda e: e["episode_id"])
+        latencies = choose_latencies(estimates, pipeline.camera.latency_default_s)
+
+    def task_for(d: Path) -> SyncTask:
+        eid = _peek_id(d)
+        lat = None if latencies is None else latencies.get(eid, {})
+        return SyncTask(d, pipeline, store.root, lat, qa_plots, curves.get(eid))
+
+    records: dict[str, dict[str, Any]] = {}
+    seen_dirs: dict[str, str] = {}
+    for rec in executor.map_unordered(sync_episode, [task_for(d) for d in dirs]):
+        key = rec["key"]
+        if key in seen_dirs and rec.get("status") == "ok":
+            rec = {"key": f"{key}@{rec['raw_dir']}", "status": "rejected", "rejects": [Reject(
+                STAGE, rec["raw_dir"], "manifest", Reason.BAD_MANIFEST.value,
+                f"episode id {key!r} already used by {seen_dirs[key]}").to_dict()]}
+        seen_dirs.setdefault(key, rec.get("raw_dir", ""))
+        records[rec["key"]] = rec
+        if strict and rec["rejects"]:
+            raise LtdataError(f"--strict: {Reject(**rec['rejects'][0])}")
+        if progress:
+            progress("sync", 1, rec.get("duration_s", 0.0) / 3600.0)
+
+    ok = [records[k] for k in sorted(records) if records[k]["status"] == "ok"]
+    all_rejects = rejects + [Reject(**r) for k in sorted(records) for r in records[k]["rejects"]]
+    _merge(store, ok, all_rejects)
+    methods: dict[str, int] = {}
+    for rec in ok:
+        methods[rec["row"]["latency_method"]] = methods.get(rec["row"]["latency_method"], 0) + 1
+    return IngestReport(
+        store=store.root,
+        episodes=len(ok),
+        rejected_episodes=len(records) - len(ok) + len(problems),
+        steps=sum(r["row"]["n_steps"] for r in ok),
+        hours=sum(r["duration_s"] for r in ok) / 3600.0,
+        resumed=sum(1 for r in records.values() if r.get("resumed")),
+        rejects=all_rejects,
+        latency_methods=methods,
+    )
+
+
+def _peek_id(episode_dir: Path) -> str:
+    try:
+        return read_manifest(episode_dir).episode_id
+    except RejectError:
+        return episode_dir.name
+
+
+def _merge(store: Store, ok: list[dict[str, Any]], rejects: list[Reject]) -> None:
+    """Consolidated tables. Episodes ingested earlier from other raw dirs stay in the store."""
+    rows = {r["row"]["episode_id"]: r for r in ok}
+    old_path = store.root / EPISODES_FILE
+    if old_path.exists():
+        import pyarrow.parquet as pq
+
+        for old in pq.read_table(old_path).to_pylist():
+            eid = old["episode_id"]
+            log_path = _result_path(store.root, eid)
+            if eid not in rows and log_path.exists() and (store.episode_dir(eid) / EPISODE_META).exists():
+                prev = json.loads(log_path.read_text())
+                if prev.get("status") == "ok":
+                    rows[eid] = prev
+                    rejects = rejects + [Reject(**r) for r in prev["rejects"]]
+    ordered = [rows[k] for k in sorted(rows)]
+    atomic_write_parquet(store.root / EPISODES_FILE, pa.Table.from_pylist([r["row"] for r in ordered], schema=EPISODE_TABLE_SCHEMA))
+    atomic_write_parquet(store.root / RUNS_FILE, pa.Table.from_pylist([run for r in ordered for run in r["runs"]], schema=RUN_TABLE_SCHEMA))
+    store.write_rejects(STAGE, rejects)

@@ -1,0 +1,335 @@
+"""The ltdata store: synced episodes, runs, frame tables, segments, rejects and fingerprints.
+
+Layout (documented in docs/store.md)::
+
+    STORE/store.json                      format, version, control rate, pipeline, ltdata version
+    STORE/episodes.parquet                one row per ingested episode (consolidated)
+    STORE/runs.parquet                    one row per contiguous run of steps
+    STORE/rejects.jsonl                   every stage's rejects (stage, file, record, reason, message)
+    STORE/segments.parquet                labeled demonstrations (relabel-join)
+    STORE/episodes/<id>/steps.parquet     synced steps
+    STORE/episodes/<id>/frames.<camera>.parquet   every source frame of that camera
+    STORE/episodes/<id>/episode.json      sources, latency, clock fit, counts, fingerprint
+    STORE/episodes/<id>/sync_qa.png       offsets histogram (+ latency cross-correlation)
+
+Every file is written atomically (temp file + rename); an episode directory appears whole or not
+at all, so a crash never leaves a half episode that a re-run would trust.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from . import __version__
+from .errors import LtdataError
+from .schema import REJECT_FIELDS, STORE_FORMAT, STORE_VERSION, Reject
+
+STORE_FILE = "store.json"
+EPISODES_FILE = "episodes.parquet"
+RUNS_FILE = "runs.parquet"
+REJECTS_FILE = "rejects.jsonl"
+SEGMENTS_FILE = "segments.parquet"
+EPISODE_DIR = "episodes"
+EPISODE_META = "episode.json"
+STEPS_FILE = "steps.parquet"
+
+
+# ---------------------------------------------------------------------------- atomic writes
+
+
+def _tmp_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_path(path)
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def atomic_write_parquet(path: Path, table: pa.Table, **kwargs: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_path(path)
+    pq.write_table(table, tmp, **kwargs)
+    os.replace(tmp, path)
+
+
+def replace_dir(tmp_dir: Path, final_dir: Path) -> None:
+    """Move a fully written directory into place, replacing an older one."""
+    trash = None
+    if final_dir.exists():
+        trash = final_dir.with_name(f".{final_dir.name}.old-{os.getpid()}")
+        os.replace(final_dir, trash)
+    os.replace(tmp_dir, final_dir)
+    if trash is not None:
+        shutil.rmtree(trash, ignore_errors=True)
+
+
+def new_tmp_dir(parent: Path, name: str) -> Path:
+    parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent))
+
+
+# ---------------------------------------------------------------------------- fingerprints
+
+
+def hash_file(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def fingerprint(config: Any, input_hashes: Iterable[str] = ()) -> str:
+    """Hash of (ltdata version, config, input hashes): a change in any of them redoes the work."""
+    h = hashlib.sha256()
+    h.update(__version__.encode())
+    h.update(json.dumps(config, sort_keys=True, default=str).encode())
+    for item in input_hashes:
+        h.update(item.encode())
+    return h.hexdigest()[:32]
+
+
+# ---------------------------------------------------------------------------- frame sources
+
+
+@dataclass(frozen=True)
+class FrameSource:
+    """Where a camera's frames live: frames of a video file, or encoded image records.
+
+    ``kind == "video"``: ``path`` is the video file, ``stream`` its video stream index and
+    ``time_base`` the stream time base (frame table ``pts`` is in it).
+    ``kind == "image_records"``: ``path`` is a Parquet file (relative to the episode directory
+    when not absolute) whose ``column`` holds one encoded image (``encoding``: jpeg/png) per row;
+    the frame table's ``record`` column points at the row. Timing fields may then be empty.
+    """
+
+    kind: str
+    path: str
+    stream: int = 0
+    time_base: tuple[int, int] = (1, 1)
+    column: str = "image"
+    encoding: str = ""
+    width: int = 0
+    height: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "path": self.path,
+            "stream": self.stream,
+            "time_base": list(self.time_base),
+            "column": self.column,
+            "encoding": self.encoding,
+            "width": self.width,
+            "height": self.height,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FrameSource:
+        d = dict(d)
+        d["time_base"] = tuple(d.get("time_base", (1, 1)))
+        return cls(**d)
+
+
+# Frame table: one row per source frame, in presentation order.
+FRAME_SCHEMA = pa.schema(
+    [
+        ("frame_index", pa.int64()),  # position in presentation order (0..n-1)
+        ("pts", pa.int64()),  # container PTS in the source time base (null for image records)
+        ("video_time_s", pa.float64()),  # seconds from the first frame's PTS (label timeline)
+        ("slot", pa.int64()),  # camera frame number on the fitted clock (drops leave holes)
+        ("receive_ns", pa.int64()),  # host receive time as logged (null if unknown)
+        ("clock_ns", pa.int64()),  # receive time on the fitted frame clock
+        ("capture_ns", pa.int64()),  # clock_ns - latency: when the frame was taken
+        ("record", pa.int64()),  # row in the image-record file (null for video)
+    ]
+)
+
+
+# Segments table (relabel-join): one labeled demonstration per row. A segment never crosses a
+# gap: its identity is (episode_id, run, first_step, last_step), steps inclusive.
+SEGMENT_SCHEMA = pa.schema(
+    [
+        ("segment_id", pa.string()),  # stable hash of (episode, run, first_step, last_step, instruction)
+        ("episode_id", pa.string()),
+        ("run", pa.int64()),
+        ("first_step", pa.int64()),  # step index within the run
+        ("last_step", pa.int64()),  # inclusive
+        ("n_steps", pa.int64()),
+        ("start_ns", pa.int64()),  # tick time of the first step
+        ("end_ns", pa.int64()),  # tick time of the last step
+        ("instruction_raw", pa.string()),
+        ("instruction", pa.string()),  # cleaned
+        ("annotator", pa.string()),
+        ("label_id", pa.string()),
+        ("source_file", pa.string()),
+        ("source_row", pa.int64()),
+        ("count", pa.int64()),  # exact duplicates merged into this row
+    ]
+)
+
+
+# ---------------------------------------------------------------------------- the store
+
+
+@dataclass
+class StoreInfo:
+    control_rate_hz: float
+    pipeline: dict[str, Any]
+    format: str = STORE_FORMAT
+    version: int = STORE_VERSION
+    ltdata_version: str = __version__
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": self.format,
+            "version": self.version,
+            "ltdata_version": self.ltdata_version,
+            "control_rate_hz": self.control_rate_hz,
+            "pipeline": self.pipeline,
+            "extra": self.extra,
+        }
+
+
+class Store:
+    """Read/write access to one store directory. Tables come back as pyarrow Tables."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    # -- creation / opening
+
+    @classmethod
+    def create(cls, root: str | Path, info: StoreInfo) -> Store:
+        store = cls(root)
+        if store.exists():
+            old = store.info()
+            if old.control_rate_hz != info.control_rate_hz:
+                raise LtdataError(
+                    f"{store.root}: store holds {old.control_rate_hz} Hz data; refusing to add "
+                    f"{info.control_rate_hz} Hz episodes (use another --out)"
+                )
+        store.root.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(store.root / STORE_FILE, info.to_dict())
+        return store
+
+    @classmethod
+    def open(cls, root: str | Path) -> Store:
+        store = cls(root)
+        if not store.exists():
+            raise LtdataError(f"{store.root}: not an ltdata store (no {STORE_FILE}); run `ltdata ingest` first")
+        info = store.info()
+        if info.format != STORE_FORMAT or info.version > STORE_VERSION:
+            raise LtdataError(
+                f"{store.root}: store format {info.format} v{info.version} is not readable by "
+                f"ltdata {__version__} (reads {STORE_FORMAT} <= v{STORE_VERSION})"
+            )
+        return store
+
+    def exists(self) -> bool:
+        return (self.root / STORE_FILE).is_file()
+
+    def info(self) -> StoreInfo:
+        d = json.loads((self.root / STORE_FILE).read_text())
+        return StoreInfo(
+            control_rate_hz=d["control_rate_hz"],
+            pipeline=d["pipeline"],
+            format=d["format"],
+            version=d["version"],
+            ltdata_version=d["ltdata_version"],
+            extra=d.get("extra", {}),
+        )
+
+    @property
+    def control_rate_hz(self) -> float:
+        return self.info().control_rate_hz
+
+    # -- paths
+
+    def episode_dir(self, episode_id: str) -> Path:
+        return self.root / EPISODE_DIR / episode_id
+
+    def steps_path(self, episode_id: str) -> Path:
+        return self.episode_dir(episode_id) / STEPS_FILE
+
+    def frames_path(self, episode_id: str, camera: str) -> Path:
+        return self.episode_dir(episode_id) / f"frames.{camera}.parquet"
+
+    # -- consolidated tables
+
+    def episodes(self) -> pa.Table:
+        return self._read_table(EPISODES_FILE)
+
+    def runs(self) -> pa.Table:
+        return self._read_table(RUNS_FILE)
+
+    def segments(self) -> pa.Table | None:
+        path = self.root / SEGMENTS_FILE
+        return pq.read_table(path) if path.exists() else None
+
+    def _read_table(self, name: str) -> pa.Table:
+        path = self.root / name
+        if not path.exists():
+            raise LtdataError(f"{path}: missing; the store is incomplete (re-run `ltdata ingest`)")
+        return pq.read_table(path)
+
+    def episode_ids(self) -> list[str]:
+        return self.episodes().column("episode_id").to_pylist()
+
+    # -- per-episode data
+
+    def episode_meta(self, episode_id: str) -> dict[str, Any]:
+        path = self.episode_dir(episode_id) / EPISODE_META
+        if not path.exists():
+            raise LtdataError(f"{path}: episode {episode_id!r} is not in the store")
+        return json.loads(path.read_text())
+
+    def steps(self, episode_id: str) -> pa.Table:
+        return pq.read_table(self.steps_path(episode_id))
+
+    def frames(self, episode_id: str, camera: str) -> pa.Table:
+        return pq.read_table(self.frames_path(episode_id, camera))
+
+    def frame_source(self, episode_id: str, camera: str) -> FrameSource:
+        meta = self.episode_meta(episode_id)
+        src = FrameSource.from_dict(meta["cameras"][camera]["source"])
+        if src.kind == "image_records" and not Path(src.path).is_absolute():
+            src = FrameSource.from_dict({**src.to_dict(), "path": str(self.episode_dir(episode_id) / src.path)})
+        return src
+
+    # -- rejects
+
+    def rejects(self, stage: str | None = None) -> list[Reject]:
+        path = self.root / REJECTS_FILE
+        if not path.exists():
+            return []
+        out = [Reject(**json.loads(line)) for line in path.read_text().splitlines() if line.strip()]
+        return [r for r in out if stage is None or r.stage == stage]
+
+    def write_rejects(self, stage: str, rejects: Iterable[Reject]) -> None:
+        """Replace this stage's rows of the shared reject report, keeping the other stages' rows."""
+        kept = [r for r in self.rejects() if r.stage != stage]
+        rows = kept + list(rejects)
+        text = "".join(json.dumps({k: getattr(r, k) for k in REJECT_FIELDS}) + "\n" for r in rows)
+        atomic_write_bytes(self.root / REJECTS_FILE, text.encode())

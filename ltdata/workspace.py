@@ -1,0 +1,12 @@
+"""The Language-Table board and workspace (metres, robot base frame). One place for these numbers:
+the simulator, the synthetic data and the robot runner's safety clamp all read them here."""
+
+# Commanded effector targets are clipped to this box (FACTS.md section 3).
+TARGET_X = (0.15, 0.6)
+TARGET_Y = (-0.3048, 0.3048)
+# The visual board: 0.4572 m (x) by 0.6096 m (y), centred at (0.35, 0).
+BOARD_CENTER = (0.35, 0.0)
+BOARD_SIZE = (0.4572, 0.6096)
+# Where resets place the effector and the blocks.
+RESET_X = (0.23, 0.52)
+RESET_Y = (-0.2248, 0.2248)

@@ -1,0 +1,77 @@
+"""Ingest against ground truth: frame choice, interpolation, actions, runs, latency."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from ltdata import schema
+from ltdata.config import apply_overrides, load_pipeline
+from ltdata.stages.ingest import ingest
+from ltdata.store import Store
+from ltdata.sync.align import choose_frames, hold
+
+from .conftest import small_pipeline
+
+
+def _truth_frame(truth, ticks):
+    """Latest frame truly captured at or before each tick (and whether a capture is within 2 ms)."""
+    idx = np.searchsorted(truth.capture_ns, ticks, side="right") - 1
+    near = np.min(np.abs(truth.capture_ns[None, :] - ticks[:, None]), axis=1) < 2_000_000
+    return idx, near
+
+
+def test_configured_latency_matches_truth(raw_corpus, tmp_path):
+    raw, truths = raw_corpus
+    pipe = small_pipeline()
+    # Give each episode its true latency through a per-run config: ingest them one by one.
+    for ep_dir, truth in zip(sorted(p for p in raw.iterdir() if p.is_dir()), truths):
+        pipe_ep = small_pipeline(**{"camera.latency": truth.latency_s})
+        report = ingest(ep_dir, tmp_path / "store", pipe_ep, qa_plots=False)
+        assert report.episodes == 1
+        store = Store.open(tmp_path / "store")
+        eid = ep_dir.name
+        steps = store.steps(eid)
+        ticks = steps.column("time_ns").to_numpy()
+        # ticks on the 5 Hz grid
+        assert np.all(ticks % pipe.control_period_ns == 0)
+        frame = steps.column(schema.frame_index_col("main")).to_numpy()
+        true_idx, near = _truth_frame(truth, ticks)
+        wrong = (frame != true_idx) & ~(near & (np.abs(frame - true_idx) <= 1))
+        assert not wrong.any(), f"{eid}: {wrong.sum()} ticks picked the wrong frame"
+        # measured state: linear interpolation of the 100 Hz log (truth is the continuous path)
+        eff = np.stack(steps.column(schema.EFFECTOR.store).to_numpy(zero_copy_only=False))
+        assert np.max(np.abs(eff - truth.effector_at(ticks))) < 2e-3
+        # commanded target: zero-order hold of the logged commands; action = next - current
+        log = pq.read_table(ep_dir / "robot.parquet")
+        t_log = log.column("time").to_numpy()
+        tgt_log = np.stack([log.column("target_x").to_numpy(), log.column("target_y").to_numpy()], 1)
+        tgt = np.stack(steps.column(schema.EFFECTOR_TARGET.store).to_numpy(zero_copy_only=False))
+        np.testing.assert_array_equal(tgt, hold(t_log, tgt_log, ticks))
+        act = np.stack(steps.column(schema.ACTION.store).to_numpy(zero_copy_only=False))
+        np.testing.assert_array_equal(act, hold(t_log, tgt_log, ticks + pipe.control_period_ns) - tgt)
+        # every frame of the video is in the frame table, capture = clock - latency
+        frames = store.frames(eid, "main")
+        assert frames.num_rows == truth.capture_ns.size
+        cap = frames.column("capture_ns").to_numpy()
+        assert np.max(np.abs(cap - truth.capture_ns)) < 3_000_000  # clock fit removes the 5 ms jitter
+
+
+def test_auto_latency_recovers_truth(latency_corpus, tmp_path):
+    raw, truths = latency_corpus
+    pipe = apply_overrides(load_pipeline("language_table_real"), {"camera.latency": "auto"})
+    report = ingest(raw, tmp_path / "store", pipe, qa_plots=True)
+    assert report.episodes == 3
+    store = Store.open(tmp_path / "store")
+    rows = store.episodes().to_pylist()
+    for row, truth in zip(rows, truths):
+        assert row["latency_method"] in ("estimated", "aggregate")
+        assert abs(row["latency_s"] - truth.latency_s) < 0.010, (row["episode_id"], row["latency_s"], truth.latency_s)
+        assert (store.episode_dir(row["episode_id"]) / "sync_qa.png").stat().st_size > 1000
+
+
+def test_choose_frames_latest_and_nearest():
+    cap = np.array([0, 100, 200, 300], np.int64)
+    ticks = np.array([-5, 0, 99, 160, 310], np.int64)
+    np.testing.assert_array_equal(choose_frames(cap, ticks, "latest"), [-1, 0, 0, 1, 3])
+    np.testing.assert_array_equal(choose_frames(cap, ticks, "nearest"), [0, 0, 1, 2, 3])
