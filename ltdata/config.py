@@ -49,7 +49,7 @@ class LatencyEstimationConfig:
 
     min_s: float = 0.0
     max_s: float = 0.5
-    max_spread_s: float = 0.015  # confidence: spread of the lag over held-out blocks
+    max_stderr_s: float = 0.005  # confidence: spread of the per-block lags / sqrt(blocks)
     blocks: int = 6
     diff_threshold: int = 6  # grey levels; smaller differences are codec noise
     width: int = 160  # motion energy is computed on a grey image about this wide
@@ -74,6 +74,18 @@ class OutputConfig:
 
 
 @dataclass
+class LabelsConfig:
+    """`ltdata relabel-join`: how hindsight labels become segments (rules in docs/labels.md)."""
+
+    time_unit: str = ""  # "s" | "frame"; "" = each label file must say (unit column or start_s/start_frame)
+    clip_tolerance_s: float = 1.0  # a label may overhang the synced range (or the video) by this much
+    min_steps: int = 1  # full control steps a demonstration needs
+    gap_policy: Literal["split", "reject"] = "split"  # a label spanning a run gap
+    nfkc: bool = False  # text: Unicode NFKC before the paper's punctuation/whitespace rule
+    lowercase: bool = False  # text: lowercase before it
+
+
+@dataclass
 class Pipeline:
     name: str = "custom"
     robot_type: str = "xarm6"
@@ -82,6 +94,7 @@ class Pipeline:
     latency_estimation: LatencyEstimationConfig = field(default_factory=LatencyEstimationConfig)
     sync: SyncConfig = field(default_factory=SyncConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    labels: LabelsConfig = field(default_factory=LabelsConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -29,6 +29,7 @@ from typing import Any, Iterable
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+import xxhash
 
 from . import __version__
 from .errors import LtdataError
@@ -56,8 +57,6 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = _tmp_path(path)
     with open(tmp, "wb") as fh:
         fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
     os.replace(tmp, path)
 
 
@@ -92,7 +91,8 @@ def new_tmp_dir(parent: Path, name: str) -> Path:
 
 
 def hash_file(path: Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.blake2b(digest_size=16)
+    """Content hash (xxh3-128: hashing must cost far less than demuxing the same file)."""
+    h = xxhash.xxh3_128()
     with open(path, "rb") as fh:
         while block := fh.read(chunk):
             h.update(block)

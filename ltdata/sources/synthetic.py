@@ -38,6 +38,7 @@ class SyntheticSpec:
     epoch_ns: int = 1_700_000_000_000_000_000
     robot_id: str = "synthetic-arm"
     camera_start_delay_s: float = 0.3
+    camera_dropouts: tuple[tuple[float, float], ...] = ()  # (start, end) s: the camera delivers nothing
 
 
 @dataclass
@@ -140,6 +141,9 @@ def write_synthetic_episode(raw_dir: str | Path, spec: SyntheticSpec) -> Truth:
     n_slots = int((spec.duration_s - spec.camera_start_delay_s) * spec.fps)
     capture_all = start + np.rint(np.arange(n_slots) * (1e9 / spec.fps)).astype(np.int64)
     keep = rng.random(n_slots) >= spec.drop_rate
+    for lo, hi in spec.camera_dropouts:
+        t_rel = (capture_all - epoch) / 1e9
+        keep &= ~((t_rel >= lo) & (t_rel < hi))
     keep[0] = keep[-1] = True
     capture = capture_all[keep]
     receive = capture + int(spec.latency_s * 1e9) + np.rint(rng.normal(0, spec.jitter_s * 1e9, capture.size)).astype(np.int64)

@@ -25,7 +25,7 @@ def read_table(path: Path, fmt: str, *, topic: str = "") -> pa.Table:
         if fmt == "parquet":
             import pyarrow.parquet as pq
 
-            return pq.read_table(path)
+            return pq.ParquetFile(path).read()  # lighter than read_table's dataset machinery
         if fmt == "csv":
             import pyarrow.csv as pcsv
 

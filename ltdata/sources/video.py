@@ -48,7 +48,7 @@ def _open(path: Path):
         raise RejectError(STAGE, str(path), "", Reason.CORRUPT_CONTAINER, f"cannot open container: {exc}") from None
     if not container.streams.video:
         container.close()
-        raise RejectError(STAGE, str(path), "", Reason.NO_FRAMES, "container has no video stream")
+        raise RejectError(STAGE, str(path), "", Reason.NO_FRAMES, "container has no video stream (or no frames)")
     return container
 
 

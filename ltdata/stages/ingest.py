@@ -172,11 +172,11 @@ def latency_prepass(task: LatencyTask) -> dict[str, Any]:
 class LatencyChoice:
     latency_s: float
     method: str  # configured | estimated | aggregate | fallback
-    spread_s: float | None = None
-    estimate_s: float | None = None
+    stderr_s: float | None = None  # of the episode's own estimate
+    estimate_s: float | None = None  # the episode's own estimate, even when not used
 
     def to_dict(self) -> dict[str, Any]:
-        return {"latency_s": self.latency_s, "method": self.method, "spread_s": self.spread_s, "estimate_s": self.estimate_s}
+        return {"latency_s": self.latency_s, "method": self.method, "stderr_s": self.stderr_s, "estimate_s": self.estimate_s}
 
 
 def choose_latencies(estimates: list[dict[str, Any]], default_s: float) -> dict[str, dict[str, LatencyChoice]]:
@@ -193,11 +193,11 @@ def choose_latencies(estimates: list[dict[str, Any]], default_s: float) -> dict[
             pool = pools.get((est["robot_id"], cam), [])
             own = e["latency_s"] if e["latency_s"] == e["latency_s"] else None
             if e["confident"]:
-                per_cam[cam] = LatencyChoice(e["latency_s"], "estimated", e["spread_s"], own)
+                per_cam[cam] = LatencyChoice(e["latency_s"], "estimated", e["stderr_s"], own)
             elif pool:
-                per_cam[cam] = LatencyChoice(float(np.median(pool)), "aggregate", e["spread_s"], own)
+                per_cam[cam] = LatencyChoice(float(np.median(pool)), "aggregate", e["stderr_s"], own)
             else:
-                per_cam[cam] = LatencyChoice(default_s, "fallback", e["spread_s"], own)
+                per_cam[cam] = LatencyChoice(default_s, "fallback", e["stderr_s"], own)
         choice[est["episode_id"]] = per_cam
     return choice
 

@@ -42,24 +42,27 @@ def _slots_from_gaps(t: np.ndarray, period: float) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(steps)])
 
 
-def _coherence(y: np.ndarray, periods: np.ndarray) -> np.ndarray:
-    return np.abs(np.exp(2j * np.pi * y[None, :] / periods[:, None]).mean(axis=1))
+def _period(y: np.ndarray, nominal: float) -> float:
+    """The frame period from ever longer baselines: over k frames the number of periods is known
+    from the previous estimate, and the jitter's share of the baseline shrinks as 1/k."""
+    diffs = np.diff(y)
+    single = diffs[(diffs > 0.5 * nominal) & (diffs < 1.5 * nominal)]
+    p = float(np.median(single)) if single.size else nominal
+    k = 8
+    while k < y.size // 2:
+        span = y[k:] - y[:-k]
+        p = float(np.median(span / np.rint(span / p)))
+        k *= 8
+    return p
 
 
 def _slots_from_phase(y: np.ndarray, nominal: float) -> np.ndarray:
-    """Slots for jittery receive times: find the period at which all frames share one phase.
+    """Slots for jittery receive times: the phase of every frame against the fitted period.
 
     Counting gaps accumulates errors (a 50 ms gap is one late frame or one drop); the phase of
     every frame against the right period does not, since jitter is far below half a period.
     """
-    diffs = np.diff(y)
-    single = diffs[(diffs > 0.5 * nominal) & (diffs < 1.5 * nominal)]
-    p0 = float(np.median(single)) if single.size else nominal
-    span = max(float(y[-1] - y[0]), p0)
-    width = p0 * p0 / span  # the coherence peak's width in period
-    for half_range, n in ((0.02 * p0, 161), (4 * width, 81), (0.25 * width, 41)):
-        cands = np.linspace(p0 - half_range, p0 + half_range, n)
-        p0 = float(cands[int(np.argmax(_coherence(y, cands)))])
+    p0 = _period(y, nominal)
     phase = np.angle(np.exp(2j * np.pi * y / p0).mean()) / (2 * np.pi) * p0
     slots = _resolve_collisions(y, np.rint((y - phase) / p0).astype(np.int64), phase, p0)
     return slots - slots[0]
@@ -111,6 +114,12 @@ def fit_frame_clock(receive_ns: np.ndarray, nominal_hz: float, hardware_ns: np.n
         period = float(np.median(np.diff(h)))
         slots = _slots_from_gaps(h, period)
         a, b, keep = _robust_line(h, y)
+        # Camera and host clocks differ by ppm: keep the slope only when the data can tell it from 1.
+        res = (y - (a + b * h))[keep]
+        se = np.std(res) / (np.std(h[keep]) * np.sqrt(max(keep.sum() - 2, 1)))
+        if abs(b - 1.0) < 3 * se:
+            b = 1.0
+            a = float(np.median((y - h)[keep]))
         fitted = a + b * h
         source = "hardware"
         period_ns = b * period

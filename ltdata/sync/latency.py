@@ -4,7 +4,8 @@ Motion energy is the share of pixels of a small grey image whose frame-to-frame 
 a few grey levels (plain mean differences drown in compression noise). A difference is placed at
 the midpoint of its two frames' (fitted) receive times and skipped when it spans a dropped frame.
 A frame received at r shows the scene at r - latency, so energy(m) correlates best with
-speed(m - latency). Confidence is the spread of the lag over separate blocks of the episode.
+speed(m - latency). Confidence comes from the spread of the lag over separate blocks of the episode (its
+standard error), since peak height or prominence does not predict the error.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ class MotionEnergy:
 class LatencyEstimate:
     latency_s: float
     spread_s: float  # robust spread of per-block lags (inf when too few informative blocks)
+    stderr_s: float  # spread / sqrt(blocks used): the uncertainty of the whole-episode lag
     confident: bool
     blocks_used: int
     lags_s: np.ndarray  # the coarse correlation curve, for the QA picture
@@ -37,6 +39,7 @@ class LatencyEstimate:
         return {
             "latency_s": self.latency_s,
             "spread_s": None if not np.isfinite(self.spread_s) else self.spread_s,
+            "stderr_s": None if not np.isfinite(self.stderr_s) else self.stderr_s,
             "confident": self.confident,
             "blocks_used": self.blocks_used,
         }
@@ -115,7 +118,7 @@ def estimate_latency(
     m_t, energy = m_t[inside], energy[inside]
     if m_t.size < 20 or np.std(energy) == 0 or np.std(speed) == 0:
         empty = np.zeros(0)
-        return LatencyEstimate(float("nan"), float("inf"), False, 0, empty, empty)
+        return LatencyEstimate(float("nan"), float("inf"), float("inf"), False, 0, empty, empty)
     lag, coarse, curve = _best_lag(m_t, energy, s_t, speed, lo, hi)
 
     # Confidence: lag per block; blocks where the arm barely moves say nothing and are skipped.
@@ -132,5 +135,6 @@ def estimate_latency(
         spread = float(1.4826 * np.median(dev)) / 1e9
     else:
         spread = float("inf")
-    confident = bool(spread <= cfg.max_spread_s)
-    return LatencyEstimate(lag / 1e9, spread, confident, len(block_lags), coarse / 1e9, curve)
+    stderr = spread / np.sqrt(max(len(block_lags), 1))
+    confident = bool(stderr <= cfg.max_stderr_s)
+    return LatencyEstimate(lag / 1e9, spread, stderr, confident, len(block_lags), coarse / 1e9, curve)
