@@ -9,6 +9,7 @@ from typing import Any, Callable
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -27,7 +28,7 @@ def user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
         try:
             return fn(*args, **kwargs)
         except LtdataError as exc:
-            console.print(f"[bold red]error:[/] {exc}", highlight=False)
+            console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
             raise typer.Exit(2) from None
 
     return wrapper
@@ -57,6 +58,6 @@ def print_rejects(rejects: list[Reject], limit: int = 8) -> None:
         table.add_row(stage, reason, str(n))
     console.print(table)
     for r in rejects[:limit]:
-        console.print(f"  {r}", highlight=False, soft_wrap=True)
+        console.print(f"  {escape(str(r))}", highlight=False, soft_wrap=True)
     if len(rejects) > limit:
         console.print(f"  ... and {len(rejects) - limit} more")

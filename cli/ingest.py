@@ -8,7 +8,8 @@ from typing import Optional
 
 import typer
 
-from ltdata.config import apply_overrides, load_pipeline, parse_set_option
+from ltdata.config import Pipeline, apply_overrides, load_pipeline, parse_set_option
+from ltdata.errors import LtdataError
 from ltdata.executor import LocalExecutor
 from ltdata.stages.ingest import ingest
 
@@ -17,7 +18,7 @@ from .common import console, out, print_rejects, progress_bar, user_errors
 
 @user_errors
 def ingest_command(
-    raw_dir: Path = typer.Argument(..., help="Raw episode directory (or a folder of them)."),
+    raw_dir: Path = typer.Argument(..., help="Raw episode directory (or a folder of them); with --from rlds, an RLDS dataset."),
     out_dir: Path = typer.Option(..., "--out", "-o", help="Store directory to write (created or updated)."),
     pipeline: str = typer.Option("language_table_real", "--pipeline", "-p", help="Bundled pipeline name or a .toml path."),
     camera_latency: Optional[str] = typer.Option(None, help="Camera latency in seconds, or 'auto' to estimate it."),
@@ -29,6 +30,7 @@ def ingest_command(
     qa: bool = typer.Option(True, help="Write a sync QA picture per episode."),
     set_: list[str] = typer.Option([], "--set", help="Override any pipeline value: section.key=value."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    source: str = typer.Option("raw", "--from", help="raw: ltdata raw episodes | rlds: an RLDS (TFDS) dataset directory."),
 ) -> None:
     """Validate raw collect episodes and synchronize them into control-rate steps."""
     overrides = parse_set_option(set_)
@@ -40,6 +42,11 @@ def ingest_command(
         "camera.time_unit": time_unit,
     })
     pipe = apply_overrides(load_pipeline(pipeline), overrides)
+    if source == "rlds":
+        _ingest_rlds(raw_dir, out_dir, pipe, strict, as_json)
+        return
+    if source != "raw":
+        raise LtdataError(f"--from {source!r}: choose raw or rlds")
     with progress_bar() as bar:
         tasks: dict[str, int] = {}
         hours = [0.0]
@@ -59,6 +66,29 @@ def ingest_command(
         console.print(
             f"[green]ingested[/] {s['episodes']} episode(s), {s['steps']} steps at {pipe.sync.control_rate_hz:g} Hz, "
             f"{s['hours']:.3f} h -> {s['store']}  (resumed {s['resumed']}, rejected episodes {s['rejected_episodes']}, "
-            f"latency: {s['latency_methods']})"
+            f"latency: {s['latency_methods']}, time units: {s['time_units']})"
         )
         print_rejects(report.rejects)
+
+
+def _ingest_rlds(rlds_dir: Path, out_dir: Path, pipe: Pipeline, strict: bool, as_json: bool) -> None:
+    """`--from rlds`: import an RLDS dataset (frames as encoded-image sources, instructions as segments)."""
+    from ltdata.stages.import_rlds import import_rlds
+
+    with progress_bar() as bar:
+        task = bar.add_task("importing RLDS episodes", total=None, extra="")
+
+        def on_progress(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        report = import_rlds(rlds_dir, out_dir, pipe, strict=strict, progress=on_progress)
+    s = report.summary()
+    if as_json:
+        out.print_json(json.dumps(s))
+        return
+    console.print(
+        f"[green]imported[/] {s['episodes']} of {s['episodes_read']} RLDS episode(s), {s['steps']} steps at "
+        f"{pipe.sync.control_rate_hz:g} Hz, {s['segments']} segment(s) -> {s['store']}  (resumed {s['resumed']}, "
+        f"rejected episodes {s['rejected_episodes']}, unlabeled steps {s['unlabeled_steps']})"
+    )
+    print_rejects(report.rejects)

@@ -7,7 +7,12 @@ from pathlib import Path
 import typer
 
 from .common import console, user_errors
+from .eval import eval_command
 from .ingest import ingest_command
+from .train import train_command
+from .publish import merge_command, publish_command, validate_command
+from .labels import labels_app, relabel_join_command, stats_command
+from .run import run_command
 
 app = typer.Typer(
     name="ltdata",
@@ -17,6 +22,15 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.command("ingest")(ingest_command)
+app.command("train")(train_command)
+app.command("eval")(eval_command)
+app.command("publish")(publish_command)
+app.command("validate")(validate_command)
+app.command("merge")(merge_command)
+app.command("relabel-join")(relabel_join_command)
+app.command("stats")(stats_command)
+app.command("run")(run_command)
+app.add_typer(labels_app, name="labels")
 
 
 @app.command("demo")
@@ -24,13 +38,14 @@ app.command("ingest")(ingest_command)
 def demo_command(
     out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="Where the demo writes everything."),
     episodes: int = typer.Option(3, help="Synthetic episodes to generate."),
-    duration: float = typer.Option(8.0, help="Seconds per episode."),
+    duration: float = typer.Option(20.0, help="Seconds per episode."),
     workers: int = typer.Option(1, "--workers", "-j"),
 ) -> None:
     """End-to-end demo on built-in simulated data."""
     from ltdata.demo import run_demo
 
-    run_demo(out, episodes=episodes, duration_s=duration, workers=workers, say=lambda s: console.print(s, highlight=False))
+    run_demo(out, episodes=episodes, duration_s=duration, workers=workers,
+             say=lambda s: console.print(s, highlight=False, soft_wrap=True))
 
 
 @app.command("pipelines")

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from . import schema as _schema
 from .errors import LtdataError
 
 
@@ -86,6 +87,57 @@ class LabelsConfig:
 
 
 @dataclass
+class PublishConfig:
+    """`ltdata publish`: layout, split, video encoding and file rollover (LeRobot v3 defaults)."""
+
+    layout: Literal["segments", "collect"] = "segments"
+    validation_share: float = 0.05  # of collect episodes (never split by segment: segments overlap)
+    codec: Literal["libsvtav1", "h264", "hevc"] = "libsvtav1"
+    crf: int = 30
+    g: int = 2
+    preset: str = ""  # "" = LeRobot's default for the codec (svt-av1: 12)
+    pix_fmt: str = "yuv420p"
+    image_width: int = 0  # 0 = output.image_width
+    image_height: int = 0  # 0 = output.image_height
+    interpolation: str = "AREA"  # swscale filter used to resize
+    chunks_size: int = 1000
+    data_files_size_in_mb: float = 100.0
+    video_files_size_in_mb: float = 200.0
+
+
+@dataclass
+class RldsConfig:
+    """`ltdata publish --format rlds`: the TFDS dataset's identity and shards (docs/rlds.md)."""
+
+    name: str = "ltdata_language_table"  # TFDS dataset name: OUT/<name>/<version>/
+    version: str = "1.0.0"
+    variant: Literal["tfrecord", "array_record"] = "tfrecord"  # array_record: readable without TensorFlow
+    shard_size_mb: float = 256.0  # a shard closes once it holds at least this much
+
+
+@dataclass
+class RldsImportConfig:
+    """`ltdata ingest --from rlds`: where an RLDS dataset keeps each store feature ("/" paths in a step).
+
+    Defaults read the public Language-Table datasets. Generic Open-X datasets map their keys here,
+    e.g. ``image = "observation/image"``, ``instruction = "language_instruction"``, and pick two
+    components of wider vectors with the ``*_dims`` lists.
+    """
+
+    image: str = _schema.RLDS_RGB
+    camera: str = "rgb"  # the store camera name the images land under
+    effector: str = _schema.EFFECTOR.rlds
+    effector_target: str = _schema.EFFECTOR_TARGET.rlds  # "" = the dataset has none: use the effector
+    action: str = _schema.ACTION.rlds
+    instruction: str = _schema.RLDS_INSTRUCTION  # int32 UTF-8 bytes (Language-Table) or a string feature
+    episode_id: str = ""  # "" = top-level episode_id, else episode_metadata/episode_id, else <split>-<index>
+    effector_dims: list[int] = field(default_factory=lambda: [0, 1])
+    action_dims: list[int] = field(default_factory=lambda: [0, 1])
+    splits: list[str] = field(default_factory=list)  # empty = every split
+    annotator: str = "rlds"  # recorded on the segments the instructions become
+
+
+@dataclass
 class Pipeline:
     name: str = "custom"
     robot_type: str = "xarm6"
@@ -95,6 +147,9 @@ class Pipeline:
     sync: SyncConfig = field(default_factory=SyncConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     labels: LabelsConfig = field(default_factory=LabelsConfig)
+    publish: PublishConfig = field(default_factory=PublishConfig)
+    rlds: RldsConfig = field(default_factory=RldsConfig)
+    rlds_import: RldsImportConfig = field(default_factory=RldsImportConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -172,6 +227,11 @@ def _from_dict(cls: type, data: dict[str, Any], where: str) -> Any:
 
 def parse_pipeline(data: dict[str, Any], where: str = "pipeline") -> Pipeline:
     return _from_dict(Pipeline, data, where)
+
+
+def parse_dataclass(cls: type, data: dict[str, Any], where: str) -> Any:
+    """Strict, typed construction of any config dataclass (train and policy configs use it too)."""
+    return _from_dict(cls, data, where)
 
 
 def bundled_pipeline_dir() -> Path:

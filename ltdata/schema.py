@@ -71,6 +71,9 @@ VECTOR_FEATURES: tuple[Feature, ...] = (EFFECTOR, EFFECTOR_TARGET, ACTION)
 # Language: LeRobot keeps it as the episode task, RLDS per step (Open-X) and as int32 bytes
 # (Language-Table, read by Octo/OpenVLA), the simulator as int32 bytes.
 LEROBOT_TASK = "task"
+# `publish --layout collect`: a whole synced run has no single instruction; its episodes carry this
+# task (the paper's word for unscripted collect data) and list their labeled segments in the sidecar.
+LEROBOT_COLLECT_TASK = "play"
 RLDS_LANGUAGE = "language_instruction"
 RLDS_INSTRUCTION = "observation/instruction"
 SIM_INSTRUCTION = "instruction"
@@ -85,6 +88,18 @@ def lerobot_image_key(camera: str) -> str:
 def lerobot_extra_key(column: str) -> str:
     """Extra robot-log columns carried through to LeRobot."""
     return f"observation.{column}"
+
+
+# RLDS / Open-X structure: the step fields beside observation and action, and the episode record.
+RLDS_STEPS = "steps"
+RLDS_REWARD = "reward"
+RLDS_DISCOUNT = "discount"
+RLDS_IS_FIRST = "is_first"
+RLDS_IS_LAST = "is_last"
+RLDS_IS_TERMINAL = "is_terminal"
+RLDS_EPISODE_METADATA = "episode_metadata"
+RLDS_EPISODE_ID = "episode_id"  # top-level in the public Language-Table datasets; in episode_metadata in ours
+RLDS_METADATA_EPISODE_ID = "episode_metadata/episode_id"
 
 
 def rlds_image_key(camera: str, primary: bool) -> str:
@@ -133,10 +148,12 @@ class Reason(str, enum.Enum):
     EMPTY_TEXT = "empty_text"
     OUTSIDE_EPISODE = "outside_episode"
     SPANS_GAP = "spans_gap"
+    BAD_TIME_UNIT = "bad_time_unit"
     # publishing / decoding
     DECODE_ERROR = "decode_error"
     STORE_MISMATCH = "store_mismatch"
     BAD_FEATURE = "bad_feature"
+    DUPLICATE_EPISODE = "duplicate_episode"
 
 
 @dataclass(frozen=True)

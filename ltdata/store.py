@@ -40,6 +40,7 @@ EPISODES_FILE = "episodes.parquet"
 RUNS_FILE = "runs.parquet"
 REJECTS_FILE = "rejects.jsonl"
 SEGMENTS_FILE = "segments.parquet"
+SEGMENTS_META_FILE = "segments.json"  # relabel-join sidecar: text cleaning spec, options, joined files
 EPISODE_DIR = "episodes"
 EPISODE_META = "episode.json"
 STEPS_FILE = "steps.parquet"
@@ -286,13 +287,18 @@ class Store:
 
     def segments(self) -> pa.Table | None:
         path = self.root / SEGMENTS_FILE
-        return pq.read_table(path) if path.exists() else None
+        return pq.ParquetFile(path).read() if path.exists() else None
+
+    def text_cleaning(self) -> dict[str, Any] | None:
+        """The instruction cleaning relabel-join applied (``segments.json``), for trainers to record."""
+        path = self.root / SEGMENTS_META_FILE
+        return json.loads(path.read_text()).get("text_cleaning") if path.exists() else None
 
     def _read_table(self, name: str) -> pa.Table:
         path = self.root / name
         if not path.exists():
             raise LtdataError(f"{path}: missing; the store is incomplete (re-run `ltdata ingest`)")
-        return pq.read_table(path)
+        return pq.ParquetFile(path).read()  # read_table would pull in pyarrow.dataset + pandas
 
     def episode_ids(self) -> list[str]:
         return self.episodes().column("episode_id").to_pylist()
@@ -306,10 +312,10 @@ class Store:
         return json.loads(path.read_text())
 
     def steps(self, episode_id: str) -> pa.Table:
-        return pq.read_table(self.steps_path(episode_id))
+        return pq.ParquetFile(self.steps_path(episode_id)).read()
 
     def frames(self, episode_id: str, camera: str) -> pa.Table:
-        return pq.read_table(self.frames_path(episode_id, camera))
+        return pq.ParquetFile(self.frames_path(episode_id, camera)).read()
 
     def frame_source(self, episode_id: str, camera: str) -> FrameSource:
         meta = self.episode_meta(episode_id)

@@ -150,3 +150,26 @@ def test_hardware_timestamps_drive_the_clock(make_episode, tmp_path):
     assert store.episode_meta("hw")["cameras"]["main"]["clock"]["source"] == "hardware"
     cap = store.frames("hw", "main")["capture_ns"].to_numpy()
     assert np.max(np.abs(cap - truth.capture_ns)) < 1_500_000  # 12 ms jitter, sub-2 ms clock
+
+
+def test_two_cameras_each_get_frames_and_latency(make_episode, tmp_path):
+    import shutil
+
+    ep, truth = make_episode("two", drop_rate=0.0)
+    shutil.copy(ep / "main.mp4", ep / "side.mp4")
+    f = pq.read_table(ep / "main.frames.parquet")
+    later = f["receive_time"].to_numpy() + 40_000_000  # the side camera's frames arrive 40 ms later
+    pq.write_table(pa.table({"receive_time": pa.array(later)}), ep / "side.frames.parquet")
+    m = json.loads((ep / "manifest.json").read_text())
+    m["cameras"].append({"name": "side", "path": "side.mp4", "frame_times": "side.frames.parquet"})
+    _write_manifest(ep, m)
+    ingest(ep.parent, tmp_path / "store", small_pipeline(**{"camera.latency": truth.latency_s}), qa_plots=False)
+    store = Store.open(tmp_path / "store")
+    steps = store.steps("two")
+    assert store.episodes()["cameras"].to_pylist() == [["main", "side"]]
+    assert store.episodes()["primary_camera"].to_pylist() == ["main"]
+    # the same latency on a clock 40 ms later: the side camera's captures look 40 ms later
+    d = store.frames("two", "side")["capture_ns"].to_numpy() - store.frames("two", "main")["capture_ns"].to_numpy()
+    assert np.all(np.abs(d - 40_000_000) < 1_000_000)
+    assert {"side.frame_index", "side.capture_ns", "side.offset_ns"} <= set(steps.column_names)
+    assert np.all(steps["side.offset_ns"].to_numpy() >= 0)

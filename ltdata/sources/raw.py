@@ -267,6 +267,13 @@ class RawEpisodeWriter:
             if len(col) < n + 1:
                 col.append(float("nan"))
 
+    def set_metadata(self, *, prompts: list[str] | None = None, extra: dict[str, Any] | None = None) -> None:
+        """Prompts and extra metadata known only once the episode is over (a recorder's prompt log)."""
+        if prompts is not None:
+            self.meta["prompts"] = list(prompts)
+        if extra is not None:
+            self.meta["extra"].update(extra)
+
     def set_robot_log(self, table: pa.Table) -> None:
         """Write a whole robot-log table at once (must hold a `time` column)."""
         self._robot_table = table

@@ -59,18 +59,16 @@ def probe_video(path: Path) -> VideoInfo:
     container = _open(path)
     try:
         stream = container.streams.video[0]
-        pts = []
+        pts: list[int | None] = []
         try:
-            for packet in container.demux(stream):
-                if packet.pts is not None and packet.size:
-                    pts.append(packet.pts)
+            pts.extend(packet.pts for packet in container.demux(stream))
         except av.error.FFmpegError as exc:
             raise RejectError(
                 STAGE, str(path), f"packet {len(pts)}", Reason.CORRUPT_CONTAINER, f"truncated or corrupt container: {exc}"
             ) from None
-        if not pts:
+        arr = np.sort(np.asarray([p for p in pts if p is not None], dtype=np.int64))  # the flush packet has no PTS
+        if not arr.size:
             raise RejectError(STAGE, str(path), "", Reason.NO_FRAMES, "video has zero frames")
-        arr = np.sort(np.asarray(pts, dtype=np.int64))
         if np.any(np.diff(arr) == 0):
             i = int(np.flatnonzero(np.diff(arr) == 0)[0]) + 1
             raise RejectError(STAGE, str(path), f"frame {i}", Reason.DUPLICATE_TIME, "two frames share one PTS")

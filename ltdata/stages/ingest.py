@@ -38,6 +38,7 @@ from ..store import (
     FrameSource,
     Store,
     StoreInfo,
+    atomic_write_bytes,
     atomic_write_json,
     atomic_write_parquet,
     fingerprint,
@@ -213,6 +214,7 @@ class SyncTask:
     latencies: dict[str, LatencyChoice] | None  # None: the configured latency
     qa_plots: bool = True
     curves: dict[str, Any] | None = None
+    config_digest: str = ""  # fingerprint of the pipeline, computed once per ingest
 
 
 def _steps_table(episode_id: str, aligned: Aligned) -> pa.Table:
@@ -269,7 +271,8 @@ def sync_episode(task: SyncTask) -> dict[str, Any]:
         raw = read_manifest(task.episode_dir)
         key = raw.episode_id
         lat_cfg = {c: v.to_dict() for c, v in (task.latencies or {}).items()}
-        fp = fingerprint({"pipeline": pipeline.to_dict(), "latency": lat_cfg, "qa": task.qa_plots}, _input_hashes(raw))
+        digest = task.config_digest or fingerprint(pipeline.to_dict())
+        fp = fingerprint({"pipeline": digest, "latency": lat_cfg, "qa": task.qa_plots}, _input_hashes(raw))
     except RejectError as exc:
         return {"key": key, "status": "rejected", "rejects": [exc.reject.to_dict()], "fingerprint": None, "resumed": False}
 
@@ -288,7 +291,7 @@ def sync_episode(task: SyncTask) -> dict[str, Any]:
         stale = task.store_root / "episodes" / key
         if stale.exists():
             shutil.rmtree(stale)
-    atomic_write_json(result_path, record)
+    atomic_write_bytes(result_path, json.dumps(record, separators=(",", ":")).encode())
     return {**record, "resumed": False}
 
 
@@ -371,7 +374,7 @@ def _sync(task: SyncTask, raw: RawEpisode, fp: str) -> dict[str, Any]:
         if task.qa_plots:
             from ..sync.qa import sync_qa_png
 
-            sync_qa_png(tmp / "sync_qa.png", raw.episode_id, aligned, latencies, task.curves)
+            sync_qa_png(tmp / "sync_qa.png", raw.episode_id, aligned, latencies, task.curves, cam_period / 1e6)
         replace_dir(tmp, final_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -396,7 +399,8 @@ def _sync(task: SyncTask, raw: RawEpisode, fp: str) -> dict[str, Any]:
         "metadata": json.dumps(raw.metadata(), sort_keys=True),
     }
     return {"key": raw.episode_id, "episode_id": raw.episode_id, "raw_dir": str(task.episode_dir), "status": "ok",
-            "fingerprint": fp, "row": row, "runs": runs, "rejects": [r.to_dict() for r in rejects], "duration_s": duration_s}
+            "fingerprint": fp, "row": row, "runs": runs, "rejects": [r.to_dict() for r in rejects], "duration_s": duration_s,
+            "time_unit": robot.unit}
 
 
 def _run_rows(episode_id: str, aligned: Aligned) -> list[dict[str, Any]]:
@@ -433,11 +437,12 @@ class IngestReport:
     resumed: int
     rejects: list[Reject]
     latency_methods: dict[str, int]
+    time_units: dict[str, int]
 
     def summary(self) -> dict[str, Any]:
         return {"store": str(self.store), "episodes": self.episodes, "rejected_episodes": self.rejected_episodes,
                 "steps": self.steps, "hours": round(self.hours, 4), "resumed": self.resumed, "rejects": len(self.rejects),
-                "latency_methods": self.latency_methods}
+                "latency_methods": self.latency_methods, "time_units": self.time_units}
 
 
 def ingest(
@@ -456,6 +461,7 @@ def ingest(
         raise LtdataError(f"{raw_dir}: raw directory not found")
     executor = executor or LocalExecutor(1)
     store = Store.create(out, StoreInfo(control_rate_hz=pipeline.sync.control_rate_hz, pipeline=pipeline.to_dict()))
+    _remove_leftovers(store.root / "episodes")
     dirs, problems = discover_episodes(raw_dir)
     rejects: list[Reject] = [p.reject for p in problems]
     if strict and rejects:
@@ -474,10 +480,12 @@ def ingest(
         estimates.sort(key=lambda e: e["episode_id"])
         latencies = choose_latencies(estimates, pipeline.camera.latency_default_s)
 
+    config_digest = fingerprint(pipeline.to_dict())
+
     def task_for(d: Path) -> SyncTask:
         eid = _peek_id(d)
         lat = None if latencies is None else latencies.get(eid, {})
-        return SyncTask(d, pipeline, store.root, lat, qa_plots, curves.get(eid))
+        return SyncTask(d, pipeline, store.root, lat, qa_plots, curves.get(eid), config_digest)
 
     records: dict[str, dict[str, Any]] = {}
     seen_dirs: dict[str, str] = {}
@@ -498,8 +506,10 @@ def ingest(
     all_rejects = rejects + [Reject(**r) for k in sorted(records) for r in records[k]["rejects"]]
     _merge(store, ok, all_rejects)
     methods: dict[str, int] = {}
+    units: dict[str, int] = {}
     for rec in ok:
         methods[rec["row"]["latency_method"]] = methods.get(rec["row"]["latency_method"], 0) + 1
+        units[rec["time_unit"]] = units.get(rec["time_unit"], 0) + 1
     return IngestReport(
         store=store.root,
         episodes=len(ok),
@@ -509,7 +519,16 @@ def ingest(
         resumed=sum(1 for r in records.values() if r.get("resumed")),
         rejects=all_rejects,
         latency_methods=methods,
+        time_units=units,
     )
+
+
+def _remove_leftovers(episodes_dir: Path) -> None:
+    """Temp directories of a crashed run (one writer per store at a time)."""
+    if episodes_dir.is_dir():
+        for p in episodes_dir.iterdir():
+            if p.name.startswith(".") and (".tmp-" in p.name or ".old-" in p.name):
+                shutil.rmtree(p, ignore_errors=True)
 
 
 def _peek_id(episode_dir: Path) -> str:

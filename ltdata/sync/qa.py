@@ -10,7 +10,8 @@ import numpy as np
 from .align import Aligned
 
 
-def sync_qa_png(path: Path, episode_id: str, aligned: Aligned, latencies: dict[str, Any], curves: dict[str, Any] | None) -> None:
+def sync_qa_png(path: Path, episode_id: str, aligned: Aligned, latencies: dict[str, Any], curves: dict[str, Any] | None,
+                frame_period_ms: float) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -20,11 +21,13 @@ def sync_qa_png(path: Path, episode_id: str, aligned: Aligned, latencies: dict[s
     with_curve = bool(curves) and any(curves.get(c, {}).get("lags_s") for c in cams)
     fig, axes = plt.subplots(1, 2 if with_curve else 1, figsize=(10 if with_curve else 5.5, 3.4), squeeze=False)
     ax = axes[0, 0]
+    all_ms = np.concatenate([aligned.offset_ns[c] for c in cams]) / 1e6 if cams else np.zeros(1)
+    bins = np.linspace(min(0.0, all_ms.min()), max(frame_period_ms, all_ms.max()), 41)
     for cam in cams:
         off_ms = aligned.offset_ns[cam] / 1e6
         for r in range(aligned.n_runs):
             sel = aligned.run == r
-            ax.hist(off_ms[sel], bins=30, alpha=0.6, label=f"{cam} run {r} ({int(sel.sum())} steps)")
+            ax.hist(off_ms[sel], bins=bins, alpha=0.6, label=f"{cam} run {r} ({int(sel.sum())} steps)")
     ax.set_xlabel("tick - frame capture time (ms)")
     ax.set_ylabel("steps")
     ax.set_title(f"{episode_id}: frame-to-tick offsets")

@@ -1,0 +1,166 @@
+"""RLDS writing: ltdata's writer with 2 workers vs. a plain single-process TFDS GeneratorBasedBuilder.
+
+Both sides get the same pre-decoded 180x320 frames (a memory-mapped .npy both read), the same
+JPEG encoder and quality (``ltdata.formats.rlds.encode_jpeg``, q95) and the same features
+(``rlds.build_features``). Figure: steps/s end to end (ltdata's time includes starting its worker
+processes). "Equal output": both datasets, read back with TFDS, hold the same decoded steps in the
+same order. TensorFlow is imported before either side is timed.
+
+    .venv/bin/python benchmarks/publish_rlds.py [--quick] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from ltdata import schema  # noqa: E402
+from ltdata.formats import rlds  # noqa: E402
+
+H, W = 180, 320
+POOL = 64  # distinct frames; step k of episode e shows frame (7 e + k) % POOL
+TARGET = 1.8
+
+
+def make_frames(path: Path) -> None:
+    """Board-like pictures: smooth shading, a few coloured blocks, mild sensor noise."""
+    rng = np.random.default_rng(0)
+    y, x = np.mgrid[0:H, 0:W].astype(np.float32)
+    frames = np.empty((POOL, H, W, 3), np.uint8)
+    for i in range(POOL):
+        img = np.stack([120 + 40 * np.sin(x / 50 + i / 9), 110 + 30 * np.cos(y / 40), 100 + 0.1 * x], -1)
+        for b in range(8):
+            cx, cy = (40 + 30 * b + 3 * i) % W, (30 + 17 * b + 2 * i) % H
+            img[max(cy - 9, 0):cy + 9, max(cx - 9, 0):cx + 9] = [(b * 50) % 255, (b * 90) % 255, (b * 130) % 255]
+        frames[i] = np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+    np.save(path, frames)
+
+
+def episode(item: tuple[str, int, int]) -> rlds.RldsEpisode:
+    """Episode `e` of `n` steps, frames read from the shared .npy (runs inside ltdata's workers too)."""
+    path, e, n = item
+    frames = np.load(path, mmap_mode="r")
+    idx = [(7 * e + k) % POOL for k in range(n)]
+    k = np.arange(n, dtype=np.float64)[:, None]
+    vec = np.hstack([0.3 + 0.001 * k, -0.1 + 0.002 * k + e * 1e-3])
+    return rlds.RldsEpisode("train", {"rgb": np.asarray(frames[idx])},
+                            {schema.EFFECTOR.store: vec, schema.EFFECTOR_TARGET.store: vec + 0.01,
+                             schema.ACTION.store: np.full((n, 2), 0.01)},
+                            [f"push block {e % 8} to the left"] * n, True, {"episode_id": f"ep{e:05d}"})
+
+
+def baseline_builder(spec: rlds.RldsSpec, items: list[tuple[str, int, int]]):
+    import tensorflow_datasets as tfds
+
+    class PlainBuilder(tfds.core.GeneratorBasedBuilder):
+        """What a TFDS user writes: one process, the same features and encoder, input order kept."""
+
+        VERSION = tfds.core.Version(spec.version)
+        disable_shuffling = True
+
+        def _info(self):
+            return tfds.core.DatasetInfo(builder=self, features=rlds.build_features(spec))
+
+        def _split_generators(self, dl_manager):
+            return {"train": self._generate_examples()}
+
+        def _generate_examples(self):
+            for item in items:
+                ep = episode(item)
+                n = ep.n_steps
+                flags = rlds.step_flags(n, ep.terminal)
+                instr = rlds.instruction_array(ep.instructions[0])
+                steps = []
+                for i in range(n):
+                    steps.append({
+                        "observation": {"rgb": rlds.encode_jpeg(ep.images["rgb"][i], spec.jpeg_quality),
+                                        "effector_translation": ep.vectors[schema.EFFECTOR.store][i].astype(np.float32),
+                                        "effector_target_translation": ep.vectors[schema.EFFECTOR_TARGET.store][i].astype(np.float32),
+                                        "instruction": instr},
+                        "action": ep.vectors[schema.ACTION.store][i].astype(np.float32),
+                        schema.RLDS_LANGUAGE: ep.instructions[i], **{k: v[i] for k, v in flags.items()}})
+                meta = {k: {"text": "", "int": 0, "float": 0.0}[kind] for k, kind in rlds.EPISODE_METADATA.items()}
+                meta["episode_id"] = ep.metadata["episode_id"]
+                yield ep.metadata["episode_id"], {"steps": steps, "episode_metadata": meta}
+
+    return PlainBuilder
+
+
+def decoded_steps(ds_dir: Path) -> dict[bytes, list[str]]:
+    """Per episode id, a digest of each decoded step (rgb, action, effector), steps in order.
+
+    Episodes are matched by id: TFDS' own builder picks its episode order itself."""
+    import hashlib
+
+    import tensorflow_datasets as tfds
+
+    ds = tfds.builder_from_directory(str(ds_dir)).as_dataset(split="train", shuffle_files=False)
+    out: dict[bytes, list[str]] = {}
+    for ep in ds:
+        digests = []
+        for st in tfds.as_numpy(ep["steps"]):
+            h = hashlib.blake2b(digest_size=16)
+            for a in (st["observation"]["rgb"], st["action"], st["observation"]["effector_translation"]):
+                h.update(np.ascontiguousarray(a).tobytes())
+            digests.append(h.hexdigest())
+        out[ep["episode_metadata"]["episode_id"].numpy()] = digests
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    n_eps, n_steps = (24, 40) if args.quick else (120, 50)
+    import tensorflow as tf  # noqa: F401  (imported before timing either side)
+
+    work = Path(tempfile.mkdtemp(prefix="bench_rlds_"))
+    try:
+        frames = work / "frames.npy"
+        make_frames(frames)
+        items = [(str(frames), e, n_steps) for e in range(n_eps)]
+        total = n_eps * n_steps
+
+        base_spec = rlds.RldsSpec("plain_tfds_rlds", "1.0.0", W, H, ("rgb",), 5.0)
+        builder = baseline_builder(base_spec, items)(data_dir=str(work / "base"))
+        t = time.perf_counter()
+        builder.download_and_prepare()
+        t_base = time.perf_counter() - t
+
+        ours_spec = rlds.RldsSpec("ltdata_rlds", "1.0.0", W, H, ("rgb",), 5.0)
+        t = time.perf_counter()
+        rlds.write_dataset(work / "ours", ours_spec, items, episode, workers=args.workers)
+        t_ours = time.perf_counter() - t
+
+        base_dir = Path(builder.data_dir)
+        ours_dir = work / "ours" / "ltdata_rlds" / "1.0.0"
+        base_steps, ours_steps = decoded_steps(base_dir), decoded_steps(ours_dir)
+        n_cmp = sum(len(v) for v in ours_steps.values())
+        equal = base_steps == ours_steps and n_cmp == total
+        size = lambda d: sum(p.stat().st_size for p in d.iterdir() if "-of-" in p.name)  # noqa: E731
+        base_sps, ours_sps = total / t_base, total / t_ours
+        ratio = ours_sps / base_sps
+        print(f"{'writer':<40} {'steps':>7} {'seconds':>8} {'steps/s':>9} {'MB':>7}")
+        print(f"{'TFDS GeneratorBasedBuilder (1 process)':<40} {total:>7} {t_base:>8.2f} {base_sps:>9.0f} {size(base_dir) / 1e6:>7.1f}")
+        print(f"{f'ltdata rlds.write_dataset ({args.workers} workers)':<40} {total:>7} {t_ours:>8.2f} {ours_sps:>9.0f} {size(ours_dir) / 1e6:>7.1f}")
+        print(f"ratio {ratio:.2f}x; equal output (same decoded steps, same order per episode): {equal} ({n_cmp} steps compared); "
+              f"{H}x{W} JPEG q{rlds.JPEG_QUALITY}")
+        print(json.dumps({"bench": "publish_rlds", "speedup_vs_tfds_builder": round(ratio, 3), "steps": total,
+                          "workers": args.workers, "equal_output": bool(equal), "target": TARGET,
+                          "met": bool(equal and ratio >= TARGET)}))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

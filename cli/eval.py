@@ -1,0 +1,72 @@
+"""`ltdata eval`: the simulated Language-Table benchmark."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from ltdata.sim import constants as C
+from ltdata.store import atomic_write_json
+
+from .common import console, out, progress_bar, user_errors
+
+
+@user_errors
+def eval_command(
+    policy: str = typer.Option("oracle", "--policy", help="random | oracle | path to a trained checkpoint."),
+    families: str = typer.Option(",".join(C.BENCHMARK_FAMILIES), help="Comma-separated task families (point2block too)."),
+    episodes: int = typer.Option(C.DEFAULT_EPISODES, help="Episodes per family."),
+    max_steps: int = typer.Option(C.DEFAULT_MAX_STEPS, help="Control steps before an episode counts as failed."),
+    seed: int = typer.Option(0, help="Same seed -> same episodes and numbers, whatever --workers."),
+    workers: int = typer.Option(1, "--workers", "-j", help="Episodes run in parallel processes."),
+    block_set: str = typer.Option("BLOCK_8", help="BLOCK_4 | BLOCK_8 | REAL_8 | RANDOM_<k>."),
+    control_rate: float = typer.Option(C.DEFAULT_CONTROL_RATE_HZ, help="Environment control rate (10 or 5 Hz)."),
+    video_dir: Optional[Path] = typer.Option(None, help="Write MP4s (instruction overlaid) of the first --videos episodes per family here."),
+    videos: int = typer.Option(1, help="Episodes per family recorded when --video-dir is set."),
+    device: str = typer.Option("cpu", help="Device for checkpoint policies."),
+    out_path: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the full report (every episode) as JSON."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    list_conditions: bool = typer.Option(False, "--list-conditions", help="Print the paper's task conditions and exit."),
+) -> None:
+    """Evaluate a policy in the simulator: success rate (Wilson 95 % CI) and SPL (bootstrap CI) per family."""
+    from ltdata.sim.evaluate import EvalConfig, evaluate
+    from ltdata.sim.tasks import conditions
+
+    fams = tuple(f.strip() for f in families.split(",") if f.strip())
+    if list_conditions:
+        from ltdata.sim.env import block_pool
+
+        conds = conditions(block_pool(block_set)[0], fams)
+        for c in conds:
+            out.print(c.label(), highlight=False)
+        console.print(f"{len(conds)} task conditions", highlight=False)
+        return
+    cfg = EvalConfig(policy=policy, families=fams, episodes=episodes, max_steps=max_steps, seed=seed, workers=workers,
+                     block_set=block_set, control_rate_hz=control_rate,
+                     video_dir=str(video_dir) if video_dir else None, videos=videos, device=device)
+    with progress_bar() as bar:
+        task = bar.add_task("episodes", total=len(fams) * episodes, extra="")
+        wins = [0]
+
+        def on_result(r) -> None:
+            wins[0] += r.success
+            bar.update(task, advance=1, extra=f"{wins[0]} successes")
+
+        report = evaluate(cfg, progress=on_result)
+    data = report.to_dict()
+    if out_path is not None:
+        atomic_write_json(out_path, data)
+    if as_json:
+        out.print_json(json.dumps({"config": data["config"], "families": data["families"]}))
+        return
+    table = Table(title=f"policy {policy} on {block_set}, {episodes} episodes/family, <= {max_steps} steps, seed {seed}")
+    for col in ("family", "success", "95% CI", "SPL", "95% CI", "mean steps"):
+        table.add_column(col)
+    for f in report.families:
+        table.add_row(f.family, f"{f.success_rate:.1%}", f"{f.success_ci[0]:.1%}-{f.success_ci[1]:.1%}",
+                      f"{f.spl:.3f}", f"{f.spl_ci[0]:.3f}-{f.spl_ci[1]:.3f}", f"{f.mean_steps:.1f}")
+    out.print(table)

@@ -1,0 +1,115 @@
+"""`ltdata relabel-join`, `ltdata stats` and `ltdata labels export-tasks`."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ltdata.config import apply_overrides, parse_pipeline, parse_set_option
+from ltdata.store import Store
+
+from .common import console, out, print_rejects, progress_bar, user_errors
+
+labels_app = typer.Typer(help="Annotation tools: export tasks to label, import their exports.", no_args_is_help=True)
+
+
+@user_errors
+def relabel_join_command(
+    store_dir: Path = typer.Argument(..., help="Store written by `ltdata ingest`."),
+    label_files: list[Path] = typer.Argument(..., help="Label files: .csv/.jsonl/.parquet (native) or .json (Label Studio export)."),
+    time_unit: Optional[str] = typer.Option(None, help="Unit of plain start/end columns: s (video seconds) or frame."),
+    clip_tolerance: Optional[float] = typer.Option(None, help="Seconds a label may overhang the synced steps or video."),
+    min_steps: Optional[int] = typer.Option(None, help="Full control steps a demonstration needs."),
+    gap_policy: Optional[str] = typer.Option(None, help="A label spanning a run gap: split | reject."),
+    nfkc: Optional[bool] = typer.Option(None, "--nfkc/--no-nfkc", help="Unicode NFKC before cleaning."),
+    lowercase: Optional[bool] = typer.Option(None, "--lowercase/--no-lowercase", help="Lowercase instructions."),
+    replace: bool = typer.Option(False, help="Rebuild from these files only (forget earlier batches)."),
+    strict: bool = typer.Option(False, help="Fail at the first reject instead of reporting and going on."),
+    set_: list[str] = typer.Option([], "--set", help="Override a pipeline value: labels.key=value."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    """Map hindsight labels onto synced steps: the store's segments table (incremental)."""
+    from ltdata.stages.relabel_join import relabel_join
+
+    store = Store.open(store_dir)
+    overrides = parse_set_option(set_)
+    overrides.update({"labels.time_unit": time_unit, "labels.clip_tolerance_s": clip_tolerance, "labels.min_steps": min_steps,
+                      "labels.gap_policy": gap_policy, "labels.nfkc": nfkc, "labels.lowercase": lowercase})
+    config = apply_overrides(parse_pipeline(store.info().pipeline, where=f"{store.root}/store.json"), overrides).labels
+    with progress_bar() as bar:
+        tasks: dict[str, int] = {}
+
+        def on_progress(phase: str, n: int) -> None:
+            if phase not in tasks:
+                tasks[phase] = bar.add_task("reading label files" if phase == "read" else "indexing episode timelines", total=None, extra="")
+            bar.update(tasks[phase], advance=n)
+
+        report = relabel_join(store_dir, list(label_files), config, strict=strict, replace=replace, progress=on_progress)
+    s = report.summary()
+    if as_json:
+        out.print_json(json.dumps({**s, "labels_config": dataclasses.asdict(config)}))
+        return
+    console.print(
+        f"[green]joined[/] {s['labels_read']} label(s) from {s['files'] - s['files_skipped']} new/changed file(s) "
+        f"({s['files_skipped']} unchanged) -> {s['segments']} segment(s) in {s['store']}/segments.parquet  "
+        f"(merged duplicates {s['merged_duplicates']}, split at gaps {s['split_labels']}, rejects {s['rejects']})",
+        highlight=False,
+    )
+    print_rejects(report.rejects)
+
+
+@user_errors
+def stats_command(
+    store_dir: Path = typer.Argument(..., help="Store directory."),
+    png: Optional[Path] = typer.Option(None, help="Histogram picture (default STORE/stats.png)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the numbers as JSON."),
+) -> None:
+    """The paper's data table for this store, plus per-annotator counts and length histograms."""
+    from rich.table import Table
+
+    from ltdata.stats import compute_stats, stats_png
+
+    store = Store.open(store_dir)
+    stats = compute_stats(store)
+    picture = stats_png(store, png or store.root / "stats.png")
+    if as_json:
+        out.print_json(json.dumps({**stats.to_dict(), "png": str(picture)}))
+        return
+    table = Table(title=f"data table: {store.root}")
+    table.add_column("quantity")
+    table.add_column("value", justify="right")
+    for k, v in stats.rows():
+        table.add_row(k, v)
+    out.print(table)
+    if stats.per_annotator:
+        per = Table(title="demonstrations per annotator")
+        per.add_column("annotator")
+        per.add_column("demonstrations", justify="right")
+        for k, v in stats.per_annotator.items():
+            per.add_row(k, f"{v:,}")
+        out.print(per)
+    console.print(f"histograms: {picture}", highlight=False)
+
+
+@labels_app.command("export-tasks")
+@user_errors
+def export_tasks_command(
+    store_dir: Path = typer.Argument(..., help="Store directory."),
+    out_file: Path = typer.Option(Path("label_studio_tasks.json"), "--out", "-o", help="Tasks JSON to import into Label Studio."),
+    fmt: str = typer.Option("label-studio", "--format", help="Annotation tool (label-studio)."),
+    url_prefix: str = typer.Option("", help="Prefix of each video URL, e.g. '/data/local-files/?d='."),
+    relative_to: Optional[Path] = typer.Option(None, help="Write video paths relative to this folder."),
+) -> None:
+    """One annotation task per collect episode (its primary video) plus the labeling config."""
+    from ltdata.errors import LtdataError
+    from ltdata.labels.label_studio import export_tasks
+
+    if fmt != "label-studio":
+        raise LtdataError(f"--format {fmt!r}: only label-studio is supported")
+    res = export_tasks(Store.open(store_dir), out_file, url_prefix=url_prefix, relative_to=relative_to)
+    console.print(f"[green]wrote[/] {res['tasks']} task(s) -> {res['out']}; labeling config (frameRate {res['fps']:g}) -> "
+                  f"{res['label_config']}", highlight=False)

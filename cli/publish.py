@@ -1,0 +1,131 @@
+"""`ltdata publish`, `ltdata validate`, `ltdata merge`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ltdata.config import apply_overrides, load_pipeline, parse_set_option
+from ltdata.errors import LtdataError
+from ltdata.executor import LocalExecutor
+
+from .common import console, out, print_rejects, progress_bar, user_errors
+
+
+def _pipeline_of(store: Path, pipeline: Optional[str]):
+    """The pipeline the store was ingested with, unless one is named."""
+    from ltdata.config import parse_pipeline
+    from ltdata.store import Store
+
+    if pipeline:
+        return load_pipeline(pipeline)
+    return parse_pipeline(Store.open(store).info().pipeline, where=f"{store}/store.json pipeline")
+
+
+@user_errors
+def publish_command(
+    store: Path = typer.Argument(..., help="ltdata store (from `ltdata ingest`, with segments from relabel-join)."),
+    out_dir: Path = typer.Option(..., "--out", "-o", help="Dataset folder to write."),
+    fmt: str = typer.Option("lerobot", "--format", "-f", help="Output format."),
+    format_variant: Optional[str] = typer.Option(None, help="rlds: tfrecord (default) | array_record (TensorFlow-free readers)."),
+    layout: Optional[str] = typer.Option(None, help="segments (one episode per labeled demo) | collect (one per synced run)."),
+    pipeline: Optional[str] = typer.Option(None, "--pipeline", "-p", help="Pipeline name/.toml (default: the store's)."),
+    codec: Optional[str] = typer.Option(None, help="libsvtav1 | h264 | hevc."),
+    crf: Optional[int] = typer.Option(None),
+    gop: Optional[int] = typer.Option(None, "--g", help="Keyframe interval (GOP size)."),
+    preset: Optional[str] = typer.Option(None),
+    image_size: Optional[str] = typer.Option(None, help="WIDTHxHEIGHT of published frames (default: pipeline output)."),
+    validation_share: Optional[float] = typer.Option(None, help="Share of collect episodes in the validation split."),
+    append: bool = typer.Option(False, help="Add the store's new episodes to an existing dataset."),
+    workers: int = typer.Option(1, "--workers", "-j", help="Store episodes decoded/encoded in parallel."),
+    strict: bool = typer.Option(False, help="Fail at the first reject."),
+    set_: list[str] = typer.Option([], "--set", help="Override any pipeline value: section.key=value."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    """Publish the store as a training dataset (LeRobot v3.0)."""
+    from ltdata.stages.publish import publish
+
+    overrides = parse_set_option(set_)
+    if image_size:
+        try:
+            w, h = (int(v) for v in image_size.lower().split("x"))
+        except ValueError:
+            raise LtdataError(f"--image-size {image_size!r}: expected WIDTHxHEIGHT, e.g. 320x180") from None
+        overrides.update({"publish.image_width": w, "publish.image_height": h})
+    overrides.update({"publish.layout": layout, "publish.codec": codec, "publish.crf": crf, "publish.g": gop,
+                      "publish.preset": preset, "publish.validation_share": validation_share})
+    overrides["rlds.variant"] = format_variant
+    pipe = apply_overrides(_pipeline_of(store, pipeline), overrides)
+    with progress_bar() as bar:
+        task = bar.add_task("publishing store episodes", total=None, extra="")
+
+        def on_progress(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        report = publish(store, out_dir, pipe, fmt=fmt, append=append, executor=LocalExecutor(workers),
+                         strict=strict, progress=on_progress)
+    s = report.summary()
+    if as_json:
+        out.print_json(json.dumps(s))
+    elif report.up_to_date:
+        console.print(f"[green]up to date[/] {s['out']}: {s['episodes']} episode(s), {s['frames']} frames")
+    else:
+        console.print(
+            f"[green]published[/] {s['episodes']} episode(s) ({s['new_episodes']} new), {s['frames']} frames, "
+            f"{s['tasks']} task(s), splits {s['splits']} -> {s['out']}  (layout {s['layout']}, "
+            f"resumed {s['resumed_sources']} store episode(s))"
+        )
+    print_rejects(report.rejects)
+
+
+@user_errors
+def validate_command(
+    dataset: Path = typer.Argument(..., help="A LeRobot v3.0 dataset folder."),
+    decode: bool = typer.Option(False, help="Also decode each episode's first and last frame."),
+    as_json: bool = typer.Option(False, "--json"),
+) -> None:
+    """Check a LeRobot v3.0 dataset for the known load-time failures; exit 1 on violations."""
+    from ltdata.formats.lerobot import validate
+
+    problems = validate(dataset, decode=decode)
+    if as_json:
+        out.print_json(json.dumps([{"check": p.check, "where": p.where, "message": p.message} for p in problems]))
+    elif not problems:
+        console.print(f"[green]ok[/] {dataset}: no violations")
+    else:
+        console.print(f"[bold red]{len(problems)} violation(s)[/] in {dataset}:")
+        for p in problems[:50]:
+            console.print(f"  {p}", highlight=False, soft_wrap=True)
+        if len(problems) > 50:
+            console.print(f"  ... and {len(problems) - 50} more")
+    if problems:
+        raise typer.Exit(1)
+
+
+@user_errors
+def merge_command(
+    datasets: list[Path] = typer.Argument(..., help="Two or more LeRobot v3.0 datasets with the same features."),
+    out_dir: Path = typer.Option(..., "--out", "-o", help="New dataset folder."),
+) -> None:
+    """Merge LeRobot v3.0 datasets (same features and fps) into a new one."""
+    from ltdata.formats.lerobot import merge
+    from ltdata.store import new_tmp_dir, replace_dir
+
+    if len(datasets) < 2:
+        raise LtdataError("merge needs at least two datasets")
+    if out_dir.exists() and any(out_dir.iterdir()):
+        raise LtdataError(f"{out_dir}: exists and is not empty")
+    tmp = new_tmp_dir(out_dir.resolve().parent, out_dir.name)
+    try:
+        s = merge([Path(d) for d in datasets], tmp)
+        replace_dir(tmp, out_dir)
+    except BaseException:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    console.print(f"[green]merged[/] {len(datasets)} datasets: {s['episodes']} episodes, {s['frames']} frames, "
+                  f"{s['tasks']} tasks -> {out_dir}")

@@ -1,0 +1,498 @@
+"""The real-time runner: per robot an inference loop and an executor, under one operator session.
+
+Per robot, three things run concurrently and never wait on each other:
+  camera     publishes frames as they arrive (cameras.py; the sim world thread for `--robot sim`)
+  inference  at every tick of the policy's control rate: applies the newest instruction, reads the
+             latest frame and arm state, calls `policy.act`, hands the action to the executor.
+             A step that overruns is logged and the missed ticks are skipped, never queued.
+  executor   sends each action as a safety-gated absolute setpoint (target + delta); when no action
+             arrives within the watchdog deadline it holds the arm where it is.
+A `Session` routes the operator's instructions and stop commands to one robot or all, and logs
+every event and the instruction timeline.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ..errors import LtdataError
+from ..policy.protocol import Policy
+from ..schema import EFFECTOR, EFFECTOR_TARGET, SIM_INSTRUCTION, SIM_RGB
+from ..sim.instructions import encode_instruction
+from .arm import Arm
+from .cameras import FrameHub, resize_for_policy
+from .safety import HIGH, LOW, Halt, SafetyConfig, gate, in_workspace, watchdog_timeout_ns
+from .timebase import now_ns, sleep_until, to_host_ns
+
+MAX_SAMPLES = 100_000  # timing samples kept per robot for the summary
+
+
+@dataclass(frozen=True)
+class Event:
+    time_ns: int
+    robot: str  # "" = the session
+    kind: str  # info | instruction | slow_step | stale_camera | watchdog | clamp | fault | stop | error ...
+    message: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"host_time_ns": to_host_ns(self.time_ns), "robot": self.robot, "kind": self.kind, "message": self.message}
+
+
+class EventLog:
+    """Thread-safe event list with listeners (the consoles) and an optional JSON Lines file."""
+
+    def __init__(self, path: Path | None = None):
+        self._lock = threading.Lock()
+        self.events: list[Event] = []
+        self._listeners: list[Callable[[Event], None]] = []
+        self._file = None
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(path, "a", buffering=1)
+
+    def listen(self, fn: Callable[[Event], None]) -> None:
+        self._listeners.append(fn)
+
+    def add(self, robot: str, kind: str, message: str) -> Event:
+        event = Event(now_ns(), robot, kind, message)
+        with self._lock:
+            self.events.append(event)
+            if self._file is not None:
+                self._file.write(json.dumps(event.to_dict()) + "\n")
+        for fn in list(self._listeners):
+            fn(event)
+        return event
+
+    def of(self, kind: str, robot: str | None = None) -> list[Event]:
+        with self._lock:
+            return [e for e in self.events if e.kind == kind and (robot is None or e.robot == robot)]
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+@dataclass(frozen=True)
+class Action:
+    tick: int
+    tick_ns: int  # when this tick was due
+    started_ns: int  # when inference started
+    done_ns: int
+    delta: np.ndarray
+    frame_capture_ns: int
+    instruction_seq: int  # which instruction the policy followed
+
+
+@dataclass
+class Sent:
+    """One executed action: what was asked, what was commanded."""
+
+    action: Action
+    sent_ns: int
+    target: np.ndarray
+    step_limited: bool
+    clamped: bool
+
+
+@dataclass
+class RobotStats:
+    ticks: int = 0
+    slow_steps: int = 0
+    skipped_ticks: int = 0
+    stale_frames: int = 0
+    watchdog_fires: int = 0
+    actions_sent: int = 0
+    actions_dropped: int = 0  # arrived while halted
+    step_limited: int = 0
+    clamped: int = 0
+    tick_error_ns: deque = field(default_factory=lambda: deque(maxlen=MAX_SAMPLES))
+    instruction_to_action_ns: deque = field(default_factory=lambda: deque(maxlen=MAX_SAMPLES))
+    camera_to_action_ns: deque = field(default_factory=lambda: deque(maxlen=MAX_SAMPLES))
+    inference_ns: deque = field(default_factory=lambda: deque(maxlen=MAX_SAMPLES))
+
+
+class RobotRunner:
+    """One robot: its policy, camera, arm, safety state and the two control threads."""
+
+    def __init__(self, name: str, arm: Arm, camera: FrameHub, policy: Policy, events: EventLog,
+                 safety: SafetyConfig = SafetyConfig(), instruction: str = "", max_frame_age_s: float = 0.5):
+        self.name, self.arm, self.camera, self.policy, self.events = name, arm, camera, policy, events
+        self.safety = safety
+        self.period_ns = round(1e9 / policy.control_rate_hz)
+        self.watchdog_ns = watchdog_timeout_ns(self.period_ns, safety)
+        self.max_frame_age_ns = round(max_frame_age_s * 1e9)
+        self.stats = RobotStats()
+        self.halt = Halt.NONE
+        self.holding = False  # the watchdog holds the arm until the next action
+        self.target = np.zeros(2)  # the commanded setpoint (virtual in dry-run)
+        self.last_action: Sent | None = None
+        self.sent: deque[Sent] = deque(maxlen=MAX_SAMPLES)
+        self._instr_lock = threading.Lock()
+        self._instr_seq = 0
+        self._instr_submitted: dict[int, int] = {0: now_ns()}
+        self._pending_instruction: str | None = instruction
+        self.instruction = instruction  # what the policy follows now
+        self._active_seq = 0
+        self._first_sent_seq = -1
+        self._cond = threading.Condition()
+        self._action: Action | None = None
+        self._running = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._fault_seen = ""
+        self._warn_seen = 0
+
+    # --- operator commands (any thread) --------------------------------------------------------
+    def set_instruction(self, text: str) -> int:
+        """Queue new language; the next tick's `act` follows it. Returns its sequence number."""
+        encode_instruction(text)  # refuse what the observation cannot carry, now, not in the loop
+        with self._instr_lock:
+            self._instr_seq += 1
+            self._instr_submitted[self._instr_seq] = now_ns()
+            self._pending_instruction = text
+            return self._instr_seq
+
+    def stop_motion(self, reason: str = "operator stop") -> None:
+        if self.halt == Halt.NONE:
+            self.halt = Halt.STOPPED
+        self._hold()
+        self.events.add(self.name, "stop", reason)
+
+    def resume(self) -> str:
+        if self.halt in (Halt.ESTOP, Halt.FAULT):
+            return f"{self.name} is {self.halt.value}: clear it first (confirmed)"
+        self._resync()
+        self.halt = Halt.NONE
+        self.events.add(self.name, "info", "resumed")
+        return ""
+
+    def emergency_stop(self) -> None:
+        self.halt = Halt.ESTOP
+        try:
+            self.arm.emergency_stop()
+        finally:
+            self.events.add(self.name, "stop", "EMERGENCY STOP")
+
+    def clear(self, confirmed: bool) -> str:
+        """clean_error + re-enable, only when the operator confirmed; the arm then stays stopped."""
+        if not confirmed:
+            return "clearing errors re-enables the arm: confirm it"
+        why = self.arm.recover()
+        if why:
+            self.events.add(self.name, "fault", f"clear failed: {why}")
+            return why
+        self.halt = Halt.STOPPED
+        self._fault_seen = ""
+        self._resync()
+        self.events.add(self.name, "info", "errors cleared and re-enabled; `resume` to continue")
+        return ""
+
+    # --- lifecycle -------------------------------------------------------------------------------
+    def prepare(self) -> None:
+        """Connect the arm, wait for the camera and check the start pose (before any tick runs)."""
+        self.arm.start()
+        self._wait_for_camera()
+        state = self.arm.state()
+        if not state.connected:
+            raise LtdataError(f"{self.name}: arm disconnected at start")
+        if not in_workspace(state.effector, tol=0.005):
+            raise LtdataError(f"{self.name}: effector at ({state.effector[0]:.3f}, {state.effector[1]:.3f}) m is outside "
+                              "the workspace (ltdata/workspace.py); jog it inside before running")
+        self._resync()
+
+    def run(self, t0_ns: int) -> None:
+        """Start the inference and executor threads; tick k is due at t0_ns + k periods."""
+        self._running.set()
+        self._threads = [threading.Thread(target=self._inference_loop, args=(t0_ns,), name=f"infer-{self.name}", daemon=True),
+                         threading.Thread(target=self._executor_loop, name=f"exec-{self.name}", daemon=True)]
+        for t in self._threads:
+            t.start()
+
+    def _wait_for_camera(self, timeout_s: float = 5.0) -> None:
+        deadline = now_ns() + round(timeout_s * 1e9)
+        while self.camera.latest() is None and now_ns() < deadline:
+            sleep_until(now_ns() + 10_000_000)
+        if self.camera.latest() is None:
+            self.events.add(self.name, "stale_camera", f"no camera frame within {timeout_s:g} s of start")
+
+    def close(self) -> None:
+        self._running.clear()
+        with self._cond:
+            self._cond.notify_all()
+        for t in self._threads:
+            t.join(timeout=3.0)
+        if self.halt == Halt.NONE:
+            self._hold()
+        self.arm.close()
+
+    def _resync(self) -> None:
+        self.target = np.clip(self.arm.state().effector.copy(), LOW, HIGH)
+        self.holding = False
+
+    def _hold(self) -> None:
+        if not self.safety.dry_run:
+            try:
+                self.target = self.arm.hold()
+            except Exception as exc:  # noqa: BLE001 - a failed hold must be reported, never swallowed
+                self.events.add(self.name, "error", f"hold failed: {exc}")
+
+    # --- inference --------------------------------------------------------------------------------
+    def _observation(self, frame, state) -> dict[str, np.ndarray]:
+        return {
+            SIM_RGB: resize_for_policy(frame.rgb, tuple(self.policy.image_size)),
+            EFFECTOR.sim: state.effector.astype(np.float32),
+            EFFECTOR_TARGET.sim: self.target.astype(np.float32),
+            SIM_INSTRUCTION: encode_instruction(self.instruction),
+        }
+
+    def _take_instruction(self) -> None:
+        with self._instr_lock:
+            text, self._pending_instruction = self._pending_instruction, None
+            seq = self._instr_seq
+        if text is None:
+            return
+        if self.stats.ticks == 0:
+            self.policy.reset(text)
+        else:
+            self.policy.set_instruction(text)
+        self.instruction, self._active_seq = text, seq
+
+    def _inference_loop(self, t0: int) -> None:
+        period = self.period_ns
+        k = 0
+        while self._running.is_set():
+            due = t0 + k * period
+            sleep_until(due)
+            if not self._running.is_set():
+                return
+            started = now_ns()
+            self.stats.tick_error_ns.append(started - due)
+            try:
+                self._take_instruction()
+                self._tick(k, due, started)
+            except Exception as exc:  # noqa: BLE001 - a failing policy stops its robot, loudly
+                self.stop_motion(f"policy failed: {type(exc).__name__}: {exc}")
+                self.events.add(self.name, "error", f"policy failed at tick {k}: {exc}")
+            self.stats.ticks += 1
+            late = now_ns() - t0
+            nxt = max(k + 1, -(-late // period))  # the first tick not already past
+            if nxt > k + 1:
+                self.stats.skipped_ticks += nxt - k - 1
+            k = nxt
+
+    def _tick(self, k: int, due: int, started: int) -> None:
+        frame = self.camera.latest()
+        if frame is None or started - frame.capture_ns > self.max_frame_age_ns:
+            self.stats.stale_frames += 1
+            if self.stats.stale_frames in (1, 10) or self.stats.stale_frames % 100 == 0:
+                age = "no frame yet" if frame is None else f"latest frame {(started - frame.capture_ns) / 1e6:.0f} ms old"
+                self.events.add(self.name, "stale_camera", f"tick {k} skipped: {age} (x{self.stats.stale_frames})")
+            return
+        delta = np.asarray(self.policy.act(self._observation(frame, self.arm.state())), np.float64).reshape(2)
+        done = now_ns()
+        self.stats.inference_ns.append(done - started)
+        if done - started > self.period_ns:
+            self.stats.slow_steps += 1
+            self.events.add(self.name, "slow_step", f"tick {k}: inference took {(done - started) / 1e6:.0f} ms "
+                            f"(> {self.period_ns / 1e6:.0f} ms); missed ticks are skipped, not queued")
+        with self._cond:
+            self._action = Action(k, due, started, done, delta, frame.capture_ns, self._active_seq)
+            self._cond.notify_all()
+
+    # --- executor ---------------------------------------------------------------------------------
+    def _executor_loop(self) -> None:
+        last = now_ns()
+        while self._running.is_set():
+            with self._cond:
+                deadline = last + self.watchdog_ns
+                while self._action is None and self._running.is_set():
+                    left = deadline - now_ns()
+                    if left <= 0:
+                        break
+                    self._cond.wait(min(left / 1e9, 0.02))
+                action, self._action = self._action, None
+            if not self._running.is_set():
+                return
+            self._watch_arm()
+            now = now_ns()
+            if action is None:
+                if not self.holding and self.halt == Halt.NONE:
+                    self.stats.watchdog_fires += 1
+                    self.holding = True
+                    self._hold()
+                    self.events.add(self.name, "watchdog", f"no action for {(now - last) / 1e6:.0f} ms "
+                                    f"(> {self.watchdog_ns / 1e6:.0f} ms): holding position")
+                last = now
+                continue
+            last = now
+            self._execute(action)
+
+    def _execute(self, action: Action) -> None:
+        if self.halt != Halt.NONE:
+            self.stats.actions_dropped += 1
+            return
+        if self.holding:
+            self.holding = False
+            self.events.add(self.name, "info", "actions flow again: watchdog released")
+        g = gate(self.target, action.delta, self.safety)
+        if g.rejected:
+            self.events.add(self.name, "error", f"tick {action.tick}: non-finite action {action.delta} ignored")
+            return
+        if not self.safety.dry_run:
+            code = self.arm.send_target(g.target)
+            if code != 0:
+                self.events.add(self.name, "fault", f"setpoint refused: {self.arm.describe(code, 'api')}")
+                return
+        sent_ns = now_ns()
+        self.target = g.target
+        self.stats.actions_sent += 1
+        self.stats.step_limited += g.step_limited
+        self.stats.clamped += g.clamped
+        self.stats.camera_to_action_ns.append(sent_ns - action.frame_capture_ns)
+        if action.instruction_seq > self._first_sent_seq:
+            self._first_sent_seq = action.instruction_seq
+            submitted = self._instr_submitted.get(action.instruction_seq)
+            if submitted is not None and action.instruction_seq > 0:
+                self.stats.instruction_to_action_ns.append(sent_ns - submitted)
+        sent = Sent(action, sent_ns, g.target.copy(), g.step_limited, g.clamped)
+        self.sent.append(sent)
+        self.last_action = sent
+
+    def _watch_arm(self) -> None:
+        """Surface arm errors/warnings; a fault halts the robot until the operator clears it."""
+        state = self.arm.state()
+        fault = state.fault
+        if fault and fault != self._fault_seen:
+            self._fault_seen = fault
+            detail = f": {self.arm.describe(state.error_code)}" if state.error_code else ""
+            if self.halt != Halt.ESTOP:
+                self.halt = Halt.FAULT
+            self.events.add(self.name, "fault", f"{fault}{detail}; `clear {self.name}` (confirmed) to clean_error "
+                            "and re-enable")
+        if state.warn_code != self._warn_seen:
+            self._warn_seen = state.warn_code
+            if state.warn_code:
+                self.events.add(self.name, "warning", f"warning {state.warn_code}: "
+                                f"{self.arm.describe(state.warn_code, 'warning')}")
+
+    def status(self) -> dict[str, Any]:
+        state = self.arm.state()
+        last = self.last_action
+        return {
+            "name": self.name, "kind": self.arm.kind, "instruction": self.instruction,
+            "halt": self.halt.value, "holding": self.holding, "dry_run": self.safety.dry_run,
+            "fault": state.fault, "error_code": state.error_code, "warn_code": state.warn_code,
+            "effector": [round(float(v), 4) for v in state.effector],
+            "target": [round(float(v), 4) for v in self.target],
+            "last_delta": None if last is None else [round(float(v), 4) for v in last.action.delta],
+            "ticks": self.stats.ticks, "actions": self.stats.actions_sent, "watchdog": self.stats.watchdog_fires,
+            "slow_steps": self.stats.slow_steps, "stale_frames": self.stats.stale_frames,
+        }
+
+
+@dataclass(frozen=True)
+class TimelineEntry:
+    """One operator instruction: when, to whom, what, from which console."""
+
+    time_ns: int
+    robots: tuple[str, ...]
+    text: str
+    source: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"host_time_ns": to_host_ns(self.time_ns), "robots": list(self.robots), "text": self.text, "source": self.source}
+
+
+class Session:
+    """One operator, several robots: routes commands, keeps the event log and instruction timeline."""
+
+    def __init__(self, robots: list[RobotRunner], events: EventLog, timeline_path: Path | None = None):
+        names = [r.name for r in robots]
+        if len(set(names)) != len(names):
+            raise LtdataError(f"robot names must be unique, got {names}")
+        self.robots = {r.name: r for r in robots}
+        self.events = events
+        self.timeline: list[TimelineEntry] = []
+        self._timeline_file = open(timeline_path, "a", buffering=1) if timeline_path else None
+        self._lock = threading.Lock()
+        self.closed = threading.Event()
+
+    def _targets(self, robot: str | None) -> list[RobotRunner]:
+        if robot in (None, "", "all", "*"):
+            return list(self.robots.values())
+        if robot not in self.robots:
+            raise LtdataError(f"no robot named {robot!r}; robots: {', '.join(self.robots)}")
+        return [self.robots[robot]]
+
+    def instruct(self, text: str, robot: str | None = None, source: str = "api") -> TimelineEntry:
+        text = " ".join(text.split())
+        if not text:
+            raise LtdataError("empty instruction")
+        targets = self._targets(robot)
+        for r in targets:
+            r.set_instruction(text)
+        entry = TimelineEntry(now_ns(), tuple(r.name for r in targets), text, source)
+        with self._lock:
+            self.timeline.append(entry)
+            if self._timeline_file is not None:
+                self._timeline_file.write(json.dumps(entry.to_dict()) + "\n")
+        self.events.add(",".join(entry.robots), "instruction", text)
+        return entry
+
+    def stop(self, robot: str | None = None) -> None:
+        for r in self._targets(robot):
+            r.stop_motion()
+
+    def resume(self, robot: str | None = None) -> list[str]:
+        return [m for r in self._targets(robot) if (m := r.resume())]
+
+    def emergency_stop(self, robot: str | None = None) -> None:
+        for r in self._targets(robot):
+            r.emergency_stop()
+
+    def clear(self, robot: str, confirmed: bool) -> str:
+        return self._targets(robot)[0].clear(confirmed)
+
+    def status(self) -> dict[str, Any]:
+        return {"robots": [r.status() for r in self.robots.values()],
+                "timeline": [e.to_dict() for e in self.timeline[-20:]]}
+
+    def start(self) -> None:
+        """Prepare every robot (in parallel: a simulated world takes seconds to spawn), then start
+        all control loops on one common tick grid."""
+        errors: list[BaseException] = []
+
+        def prepare(r: RobotRunner) -> None:
+            try:
+                r.prepare()
+            except BaseException as exc:  # noqa: BLE001 - re-raised below, in the caller's thread
+                errors.append(exc)
+
+        threads = [threading.Thread(target=prepare, args=(r,)) for r in self.robots.values()]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if errors:
+            for r in self.robots.values():
+                r.arm.close()
+            raise errors[0]
+        t0 = now_ns() + min(r.period_ns for r in self.robots.values())
+        for r in self.robots.values():
+            r.run(t0)
+        self.events.add("", "info", f"running {len(self.robots)} robot(s): {', '.join(self.robots)}")
+
+    def close(self) -> None:
+        for r in self.robots.values():
+            r.close()
+        self.closed.set()
+        if self._timeline_file is not None:
+            self._timeline_file.close()
+            self._timeline_file = None

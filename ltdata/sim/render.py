@@ -1,0 +1,193 @@
+"""Camera images of the simulator.
+
+"reference" renders the whole scene with PyBullet's TinyRenderer every frame, as the public
+reference does. "fast" gives the same picture for less: the static scene (floor, board) is
+rendered once and cached with its depth; each frame renders only the moving bodies in a mirror
+scene (a second, visual-only PyBullet client) and composites them by depth; arm links outside the
+view are dropped from the mirror. (Drawing the arm with its collision meshes was measured too:
+faster, but ~26 dB against the reference frame, so it is not used.)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pybullet as p
+
+from . import constants as C
+from .blocks import create_visual
+from .scene import add_static_scene
+
+RENDER_MODES = ("fast", "reference", "none")
+
+
+@dataclass(frozen=True)
+class Camera:
+    """The fixed scene camera (FACTS.md: pose, focal 256.96 px at 180x320), scaled to `height`."""
+
+    height: int
+    width: int
+    view: tuple[float, ...]
+    proj: tuple[float, ...]
+
+    def to_pixels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points (n, 3) -> pixel (col, row) and whether each lies in front of the camera."""
+        v = np.asarray(self.view).reshape(4, 4).T  # PyBullet matrices are column-major
+        pr = np.asarray(self.proj).reshape(4, 4).T
+        hom = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ (pr @ v).T
+        w = hom[:, 3]
+        ndc = hom[:, :2] / np.where(np.abs(w) < 1e-9, 1e-9, w)[:, None]
+        cols = (ndc[:, 0] + 1) * 0.5 * self.width
+        rows = (1 - ndc[:, 1]) * 0.5 * self.height
+        return np.stack([cols, rows], axis=1), w > 0
+
+
+def camera(size: tuple[int, int] = (C.IMAGE_HEIGHT, C.IMAGE_WIDTH)) -> Camera:
+    h, w = size
+    orn = p.getQuaternionFromEuler(C.CAMERA_EULER)
+    rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+    pos = np.array(C.CAMERA_POSITION)
+    look_at = pos + rot @ np.array([0.0, 0.0, 1.0])
+    up = -(rot @ np.array([0.0, 1.0, 0.0]))
+    view = p.computeViewMatrix(pos.tolist(), look_at.tolist(), up.tolist())
+    focal = C.CAMERA_FOCAL_PX * h / C.IMAGE_HEIGHT
+    fov_deg = math.degrees(2 * math.atan(h / 2 / focal))
+    proj = p.computeProjectionMatrixFOV(fov_deg, w / h, C.CAMERA_NEAR, C.CAMERA_FAR)
+    return Camera(h, w, tuple(view), tuple(proj))
+
+
+def _image(client: int, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """RGB and depth buffer (1.0 where nothing was drawn) from TinyRenderer."""
+    _, _, rgba, depth, _ = p.getCameraImage(cam.width, cam.height, cam.view, cam.proj, renderer=p.ER_TINY_RENDERER,
+                                            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
+    rgb = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)[:, :, :3]
+    return rgb, np.asarray(depth, dtype=np.float32).reshape(cam.height, cam.width)
+
+
+class ReferenceRenderer:
+    """TinyRenderer over the whole physics scene, every frame (the public reference's way)."""
+
+    def __init__(self, client: int, scene: dict[str, Any], size: tuple[int, int]):
+        self._client = client
+        self.camera = camera(size)
+
+    def render(self) -> np.ndarray:
+        return _image(self._client, self.camera)[0].copy()
+
+    def close(self) -> None:
+        pass
+
+
+class FastRenderer:
+    """Cached static background + a visual-only mirror of the moving bodies, composited by depth."""
+
+    def __init__(self, client: int, scene: dict[str, Any], size: tuple[int, int]):
+        self._src = client
+        self.camera = camera(size)
+        self._mirror = p.connect(p.DIRECT)
+        m = self._mirror
+        # 1. The static scene, rendered once in the mirror and then removed from it.
+        static = add_static_scene(m)
+        self._bg_rgb, self._bg_depth = _image(m, self.camera)
+        for b in static:
+            p.removeBody(b, physicsClientId=m)
+        # 2. Mirrors of the moving bodies.
+        self._blocks = {src: p.createMultiBody(0, -1, create_visual(p, m, name), physicsClientId=m)
+                        for name, src in scene["blocks"].items()}
+        self._effector_src = scene["effector"]
+        self._effector = self._copy_body(scene["effector"])
+        self._arm = scene["arm"]
+        self._links = self._arm_links()  # link index -> (visual shape, mirror body or None)
+
+    def _copy_body(self, body: int) -> int:
+        """A visual-only copy in the mirror of a single-link body of the physics scene."""
+        vis = p.getVisualShapeData(body, physicsClientId=self._src)[0]
+        shape = self._shape_from_data(vis[2], vis[3], vis[4], vis[5], vis[6], vis[7])
+        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=self._src)
+        return p.createMultiBody(0, -1, shape, basePosition=pos, baseOrientation=orn, physicsClientId=self._mirror)
+
+    def _shape_from_data(self, geom: int, dims, filename: bytes, local_pos, local_orn, rgba) -> int:
+        m = self._mirror
+        kw = dict(rgbaColor=rgba, visualFramePosition=local_pos, visualFrameOrientation=local_orn, physicsClientId=m)
+        if geom == p.GEOM_MESH:
+            return p.createVisualShape(p.GEOM_MESH, fileName=filename.decode(), meshScale=dims, **kw)
+        if geom == p.GEOM_BOX:
+            return p.createVisualShape(p.GEOM_BOX, halfExtents=[d / 2 for d in dims], **kw)
+        if geom == p.GEOM_CYLINDER:
+            return p.createVisualShape(p.GEOM_CYLINDER, length=dims[0], radius=dims[1], **kw)
+        raise ValueError(f"unsupported visual geometry {geom}")
+
+    def _arm_links(self) -> dict[int, list]:
+        links: dict[int, list] = {}
+        visual = {v[1]: v for v in p.getVisualShapeData(self._arm, physicsClientId=self._src)}
+        for link, v in visual.items():
+            if link < 0:
+                continue  # the URDF's world link has no visual
+            links[link] = [self._shape_from_data(v[2], v[3], v[4], v[5], v[6], v[7]), None]
+        return links
+
+    def _sync(self) -> None:
+        src, m = self._src, self._mirror
+        for body, mirror in self._blocks.items():
+            pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=src)
+            p.resetBasePositionAndOrientation(mirror, pos, orn, physicsClientId=m)
+        pos, orn = p.getBasePositionAndOrientation(self._effector_src, physicsClientId=src)
+        p.resetBasePositionAndOrientation(self._effector, pos, orn, physicsClientId=m)
+        for link, entry in self._links.items():
+            visible = self._in_view(link)
+            if visible and entry[1] is None:
+                entry[1] = p.createMultiBody(0, -1, entry[0], physicsClientId=m)
+            elif not visible and entry[1] is not None:
+                p.removeBody(entry[1], physicsClientId=m)
+                entry[1] = None
+            if entry[1] is not None:
+                state = p.getLinkState(self._arm, link, physicsClientId=src)
+                p.resetBasePositionAndOrientation(entry[1], state[4], state[5], physicsClientId=m)
+
+    def _in_view(self, link: int) -> bool:
+        lo, hi = p.getAABB(self._arm, link, physicsClientId=self._src)
+        lo, hi = np.array(lo) - 0.01, np.array(hi) + 0.01  # a margin over the collision hull
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        px, front = self.camera.to_pixels(corners)
+        if not front.any():
+            return False
+        if not front.all():
+            return True  # straddles the camera plane: keep it
+        return not (px[:, 0].max() < 0 or px[:, 0].min() > self.camera.width
+                    or px[:, 1].max() < 0 or px[:, 1].min() > self.camera.height)
+
+    def render(self) -> np.ndarray:
+        self._sync()
+        rgb, depth = _image(self._mirror, self.camera)
+        fg = depth < self._bg_depth  # empty pixels have depth 1.0, behind every background pixel
+        out = self._bg_rgb.copy()
+        out[fg] = rgb[fg]
+        return out
+
+    def close(self) -> None:
+        if self._mirror is not None:
+            p.disconnect(self._mirror)
+            self._mirror = None
+
+
+def make_renderer(mode: str, client: int, scene: dict[str, Any], size: tuple[int, int]):
+    if mode == "none":
+        return None
+    if mode == "reference":
+        return ReferenceRenderer(client, scene, size)
+    return FastRenderer(client, scene, size)
+
+
+def annotate(frame: np.ndarray, text: str, success: bool = False) -> np.ndarray:
+    """Write the instruction (and a success mark) on a video frame."""
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(frame)
+    draw = ImageDraw.Draw(img)
+    bar = max(14, frame.shape[0] // 14)
+    draw.rectangle([0, 0, frame.shape[1], bar], fill=(0, 0, 0))
+    draw.text((6, 2), text + ("   [success]" if success else ""), fill=(120, 255, 120) if success else (255, 255, 255))
+    return np.asarray(img)

@@ -1,0 +1,254 @@
+"""ltdata's RLDS writer: TFDS loads what it writes (both loaders, both variants), every value
+compared; shards independent of --workers; publish-stage integration; store -> RLDS -> store."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ltdata.errors import LtdataError, RejectError
+from ltdata.store import Store
+
+from .conftest import small_pipeline
+
+tfds = pytest.importorskip("tensorflow_datasets")  # the `rlds` extra; installed in CI
+from PIL import Image  # noqa: E402
+
+from ltdata.formats import rlds  # noqa: E402
+from ltdata.stages.import_rlds import import_rlds  # noqa: E402
+
+from .test_rlds_import import H, W, build_language_table, frame, lt_episode  # noqa: E402
+
+N_EPISODES = 5
+IN_ORDER = tfds.ReadConfig(interleave_cycle_length=1)  # shard after shard: episodes in written order
+
+
+def _episode(i: int) -> rlds.RldsEpisode:
+    """Deterministic episode i (top-level so spawned workers can build it)."""
+    rng = np.random.default_rng(i)
+    n = 2 + i
+    vectors = {"effector_translation": rng.normal(size=(n, 2)), "effector_target_translation": rng.normal(size=(n, 2)),
+               "action": rng.normal(size=(n, 2))}
+    texts = [f"push block {i} left"] * (n - 1) + ["ünïcode ok"]
+    return rlds.RldsEpisode("train" if i % 3 else "validation", {"rgb": np.stack([frame(10 * i + k) for k in range(n)])},
+                            vectors, texts, terminal=i % 2 == 0,
+                            metadata={"episode_id": f"ep{i}", "source_episode_id": f"src{i}", "run": i, "first_step": 3,
+                                      "last_step": 3 + n - 1, "annotator": "ann", "latency_s": 0.08})
+
+
+SPEC = rlds.RldsSpec("tiny_rlds", "1.2.0", W, H, ("rgb",), 5.0, shard_bytes=6000)
+
+
+def _files(ds_dir: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(ds_dir.iterdir()) if "-of-" in p.name or p.name == "features.json"}
+
+
+def _check_episode(ep: dict, want: rlds.RldsEpisode) -> None:
+    """Every value of one loaded episode (numpy, images decoded) against what was written."""
+    steps = ep["steps"]
+    n = want.n_steps
+    assert len(steps["action"]) == n
+    for f in ("effector_translation", "effector_target_translation"):
+        np.testing.assert_array_equal(steps["observation"][f], want.vectors[f].astype(np.float32))
+    np.testing.assert_array_equal(steps["action"], want.vectors["action"].astype(np.float32))
+    frames = want.images["rgb"]
+    assert steps["observation"]["rgb"].shape == (n, H, W, 3)
+    assert np.abs(steps["observation"]["rgb"].astype(int) - frames.astype(int)).mean() < 6  # JPEG (q95, 4:2:0)
+    for k in range(n):
+        text = bytes(steps["observation"]["instruction"][k][steps["observation"]["instruction"][k] > 0].astype(np.uint8))
+        assert text.decode() == want.instructions[k]
+        lang = steps["language_instruction"][k]
+        assert (lang.decode() if isinstance(lang, bytes) else lang) == want.instructions[k]
+    flags = rlds.step_flags(n, want.terminal)
+    for k, v in flags.items():
+        np.testing.assert_array_equal(np.asarray(steps[k]), v)
+    meta = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in ep["episode_metadata"].items()}
+    for k, v in want.metadata.items():
+        assert meta[k] == pytest.approx(v), k
+
+
+def _batched(ds) -> list[dict]:
+    """tf.data episodes with their steps batched into arrays."""
+    out = []
+    for ep in ds:
+        n = int(ep["steps"].cardinality()) if int(ep["steps"].cardinality()) > 0 else 10_000
+        steps = next(iter(tfds.as_numpy(ep["steps"].batch(n))))
+        out.append({"steps": steps, "episode_metadata": tfds.as_numpy(ep["episode_metadata"])})
+    return out
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory) -> dict[int, Path]:
+    root = tmp_path_factory.mktemp("rlds_written")
+    out = {}
+    for workers in (1, 2):
+        summary = rlds.write_dataset(root / f"w{workers}", SPEC, range(N_EPISODES), _episode, workers=workers)
+        assert (summary.episodes, summary.steps) == (N_EPISODES, sum(2 + i for i in range(N_EPISODES)))
+        out[workers] = root / f"w{workers}"
+    return out
+
+
+def test_shards_do_not_depend_on_workers(written):
+    one, two = (_files(written[w] / "tiny_rlds" / "1.2.0") for w in (1, 2))
+    assert one == two
+    assert sum("-train." in k for k in one) > 1  # the shard size rolled over
+
+
+def test_tfds_loads_every_value(written):
+    want = [_episode(i) for i in range(N_EPISODES)]
+    by_split = {s: [e for e in want if e.split == s] for s in ("train", "validation")}
+    ds_dir = written[2] / "tiny_rlds" / "1.2.0"
+    b1 = tfds.builder_from_directory(str(ds_dir))
+    b2 = tfds.builder("tiny_rlds", data_dir=str(written[2]))
+    for builder in (b1, b2):
+        assert builder.info.metadata["control_rate_hz"] == 5.0
+        assert {s: builder.info.splits[s].num_examples for s in builder.info.splits} == {"train": 3, "validation": 2}
+        for split, eps in by_split.items():
+            got = _batched(builder.as_dataset(split=split, shuffle_files=False, read_config=IN_ORDER))
+            assert len(got) == len(eps)
+            for g, w in zip(got, eps):  # written in input order
+                _check_episode(g, w)
+    skip = {"steps": {"observation": {"rgb": tfds.decode.SkipDecoding()}}}
+    for ep, w in zip(_batched(b1.as_dataset(split="train", shuffle_files=False, decoders=skip, read_config=IN_ORDER)), by_split["train"]):
+        assert list(ep["steps"]["observation"]["rgb"]) == [rlds.encode_jpeg(f) for f in w.images["rgb"]]  # the exact JPEGs
+
+
+def test_array_record_variant_reads_without_tf_data(tmp_path):
+    spec = rlds.RldsSpec("tiny_ar", "1.0.0", W, H, ("rgb",), 10.0, variant="array_record")
+    rlds.write_dataset(tmp_path, spec, range(3), _episode)
+    ds_dir = tmp_path / "tiny_ar" / "1.0.0"
+    assert any(p.name.endswith("-of-00001") and "array_record" in p.name for p in ds_dir.iterdir())
+    source = tfds.data_source("tiny_ar", data_dir=str(tmp_path), split="train")
+    want = [e for e in (_episode(i) for i in range(3)) if e.split == "train"]
+    assert len(source) == len(want)
+    for k, w in enumerate(want):
+        ep = source[k]
+        steps = ep["steps"]
+        if not isinstance(steps, dict):  # a sequence of step dicts
+            steps = {"observation": {key: np.stack([s["observation"][key] for s in steps]) for key in steps[0]["observation"]},
+                     **{key: np.stack([s[key] for s in steps]) for key in steps[0] if key != "observation"}}
+        _check_episode({"steps": steps, "episode_metadata": ep["episode_metadata"]}, w)
+
+
+def test_writer_rejects_bad_values():
+    enc = rlds.EpisodeEncoder(SPEC)
+    ep = _episode(1)
+    ep.images["rgb"] = ep.images["rgb"][:, :10]
+    with pytest.raises(RejectError, match="expected"):
+        enc.encode(ep, "ep1")
+    ep = _episode(1)
+    small = io.BytesIO()
+    Image.fromarray(frame(0, 10, 10)).save(small, format="JPEG")
+    ep.images["rgb"] = [small.getvalue()] * ep.n_steps
+    with pytest.raises(RejectError, match="10x10"):
+        enc.encode(ep, "ep1")
+    with pytest.raises(RejectError, match="512"):
+        rlds.instruction_array("x" * 513)
+    with pytest.raises(RejectError, match="not UTF-8"):
+        rlds.instruction_text(np.array([0xC3, 0x28, 0, 0]), "here")
+    with pytest.raises(RejectError, match="zero padded"):
+        rlds.instruction_text(np.array([0x61, 0, 0x62, 0]), "here")
+    assert rlds.instruction_text(rlds.instruction_array("déjà vu"), "") == "déjà vu"
+
+
+def test_step_conventions():
+    f = rlds.step_flags(3, terminal=True)
+    assert f["is_first"].tolist() == [True, False, False] and f["is_last"].tolist() == [False, False, True]
+    assert f["is_terminal"].tolist() == [False, False, True] and f["reward"].tolist() == [0, 0, 1]
+    f = rlds.step_flags(2, terminal=False)  # a collect run is truncated, not finished
+    assert f["is_terminal"].tolist() == [False, False] and f["reward"].tolist() == [0, 0]
+    assert f["discount"].tolist() == [1, 1]
+
+
+# ---------------------------------------------------------------------------- the publish stage
+
+
+@pytest.fixture(scope="module")
+def lt_store(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("rlds_pub")
+    ds_dir = build_language_table(root / "tfds", [lt_episode(k, n) for k, n in enumerate((4, 3, 5))])
+    import_rlds(ds_dir, root / "store", small_pipeline())
+    return root / "store"
+
+
+def _pub_pipeline(**kw):
+    base = {"publish.validation_share": 0.0, "publish.image_width": W, "publish.image_height": H, "rlds.name": "lt_pub"}
+    base.update(kw)
+    return small_pipeline(**base)
+
+
+def test_publish_segments_then_import_round_trip(lt_store, tmp_path):
+    from ltdata.stages.publish import publish
+
+    rep = publish(lt_store, tmp_path / "rlds", _pub_pipeline(), fmt="rlds")
+    assert (rep.episodes, rep.frames, rep.tasks) == (3, 12, 3)
+    store = Store.open(lt_store)
+    segs = {s["segment_id"]: s for s in store.segments().to_pylist()}
+    builder = tfds.builder("lt_pub", data_dir=str(tmp_path / "rlds"))
+    assert builder.info.metadata["control_rate_hz"] == 5.0
+    assert builder.info.metadata["ltdata"]["layout"] == "segments"
+    got = _batched(builder.as_dataset(split="train", shuffle_files=False, read_config=IN_ORDER))
+    assert len(got) == 3
+    for ep in got:
+        meta = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in ep["episode_metadata"].items()}
+        seg = segs[meta["episode_id"]]
+        assert (meta["source_episode_id"], meta["first_step"], meta["last_step"]) == (seg["episode_id"], seg["first_step"], seg["last_step"])
+        assert meta["annotator"] == "rlds" and meta["instruction_raw"] == seg["instruction_raw"]
+        steps = store.steps(seg["episode_id"])
+        np.testing.assert_array_equal(ep["steps"]["action"],
+                                      np.stack(steps.column("action").to_numpy(zero_copy_only=False)).astype(np.float32))
+        assert {s.decode() for s in ep["steps"]["language_instruction"]} == {seg["instruction"]}
+        assert ep["steps"]["is_terminal"].tolist()[-1] and ep["steps"]["reward"].tolist()[-1] == 1.0
+
+    # store -> RLDS -> store: same steps and instructions, images within JPEG tolerance
+    back = import_rlds(tmp_path / "rlds", tmp_path / "store2", small_pipeline())
+    assert (back.episodes_read, back.episodes, back.segments) == (3, 3, 3)
+    store2 = Store.open(tmp_path / "store2")
+    seg2 = {s["instruction"]: s for s in store2.segments().to_pylist()}
+    for seg in segs.values():
+        s2 = seg2[seg["instruction"]]
+        a, b = store.steps(seg["episode_id"]), store2.steps(s2["episode_id"])
+        for col in ("effector_translation", "effector_target_translation", "action"):
+            np.testing.assert_array_equal(np.stack(b.column(col).to_numpy(zero_copy_only=False)),
+                                          np.stack(a.column(col).to_numpy(zero_copy_only=False)).astype(np.float32))
+        from ltdata.frames import read_frames
+
+        n = seg["n_steps"]
+        fa = read_frames(store.frame_source(seg["episode_id"], "rgb"), store.frames(seg["episode_id"], "rgb"), range(n))
+        fb = read_frames(store2.frame_source(s2["episode_id"], "rgb"), store2.frames(s2["episode_id"], "rgb"), range(n))
+        assert np.abs(fa.astype(int) - fb.astype(int)).mean() < 6  # one JPEG re-encode (q95)
+
+
+def test_publish_collect_layout_array_record_cli(lt_store, tmp_path):
+    from typer.testing import CliRunner
+
+    from ltdata_cli.main import app
+
+    res = CliRunner().invoke(app, ["publish", str(lt_store), "--out", str(tmp_path / "ar"), "--format", "rlds",
+                                   "--format-variant", "array_record", "--layout", "collect", "--json", "--image-size",
+                                   f"{W}x{H}", "--validation-share", "0", "--set", "rlds.name=lt_collect", "-j", "2"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["frames"] == 12
+    source = tfds.data_source("lt_collect", data_dir=str(tmp_path / "ar"), split="train")
+    assert len(source) == 3
+    ep = source[0]
+    steps = ep["steps"]
+    flags = [s["is_terminal"] for s in steps] if not isinstance(steps, dict) else list(steps["is_terminal"])
+    assert not any(flags)  # whole runs are truncated play, not finished tasks
+    langs = [s["language_instruction"] for s in steps] if not isinstance(steps, dict) else list(steps["language_instruction"])
+    assert len({bytes(x) if not isinstance(x, str) else x.encode() for x in langs}) == 1  # one labeled segment covers the run
+    res = CliRunner().invoke(app, ["publish", str(lt_store), "--out", str(tmp_path / "ar"), "--format", "rlds", "--append"])
+    assert res.exit_code == 2 and "--append is not supported" in res.output
+
+
+def test_not_a_dataset_errors(tmp_path):
+    with pytest.raises(LtdataError, match="not a TFDS dataset"):
+        rlds.open_builder(tmp_path)
+    (tmp_path / "x" / "1.0.0").mkdir(parents=True)
+    (tmp_path / "x" / "1.0.0" / "dataset_info.json").write_text("{}")
+    with pytest.raises(LtdataError, match="features.json"):
+        rlds.open_builder(tmp_path)
