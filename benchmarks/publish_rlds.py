@@ -3,17 +3,23 @@
 Both sides get the same pre-decoded 180x320 frames (a memory-mapped .npy both read), the same
 JPEG encoder and quality (``ltdata.formats.rlds.encode_jpeg``, q95) and the same features
 (``rlds.build_features``). Figure: steps/s end to end (ltdata's time includes starting its worker
-processes). "Equal output": both datasets, read back with TFDS, hold the same decoded steps in the
-same order. TensorFlow is imported before either side is timed.
+processes), the median of ``--rounds`` interleaved rounds (the machine may be shared: interleaving
+exposes both sides to the same load). Printed beside it: CPU ms/step (all processes of a side; it
+does not depend on the load) and the cores a side got (CPU seconds / wall seconds). With Linux's
+sched_autogroup (on here) the CPU is shared between sessions, not processes: while another session
+is busy, the two workers together get what one process gets, and no parallel speedup can show. "Equal output": both datasets, read back with TFDS, hold the same
+decoded steps in the same order. TensorFlow is imported before either side is timed.
 
-    .venv/bin/python benchmarks/publish_rlds.py [--quick] [--workers 2]
+    .venv/bin/python benchmarks/publish_rlds.py [--quick] [--workers 2] [--rounds 3]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -116,12 +122,23 @@ def decoded_steps(ds_dir: Path) -> dict[bytes, list[str]]:
     return out
 
 
+def timed(fn) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process and of its finished children) of fn()."""
+    c0, t0 = os.times(), time.perf_counter()
+    fn()
+    wall, c1 = time.perf_counter() - t0, os.times()
+    return wall, (c1.user - c0.user) + (c1.system - c0.system) + (c1.children_user - c0.children_user) + (
+        c1.children_system - c0.children_system)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=0, help="interleaved rounds (default: 2 with --quick, else 3)")
     args = ap.parse_args()
     n_eps, n_steps = (24, 40) if args.quick else (120, 50)
+    rounds = args.rounds or (2 if args.quick else 3)
     import tensorflow as tf  # noqa: F401  (imported before timing either side)
 
     work = Path(tempfile.mkdtemp(prefix="bench_rlds_"))
@@ -130,33 +147,44 @@ def main() -> None:
         make_frames(frames)
         items = [(str(frames), e, n_steps) for e in range(n_eps)]
         total = n_eps * n_steps
-
         base_spec = rlds.RldsSpec("plain_tfds_rlds", "1.0.0", W, H, ("rgb",), 5.0)
-        builder = baseline_builder(base_spec, items)(data_dir=str(work / "base"))
-        t = time.perf_counter()
-        builder.download_and_prepare()
-        t_base = time.perf_counter() - t
-
         ours_spec = rlds.RldsSpec("ltdata_rlds", "1.0.0", W, H, ("rgb",), 5.0)
-        t = time.perf_counter()
-        rlds.write_dataset(work / "ours", ours_spec, items, episode, workers=args.workers)
-        t_ours = time.perf_counter() - t
+        plain = baseline_builder(base_spec, items)
+        times: dict[str, list[tuple[float, float]]] = {"base": [], "ours": []}
+        for r in range(rounds):
+            last = r == rounds - 1
+            builder = plain(data_dir=str(work / f"base{r}"))
+            times["base"].append(timed(builder.download_and_prepare))
+            times["ours"].append(timed(lambda: rlds.write_dataset(work / f"ours{r}", ours_spec, items, episode,
+                                                                  workers=args.workers)))
+            if not last:  # keep the disk small; the last round's datasets are compared
+                shutil.rmtree(work / f"base{r}")
+                shutil.rmtree(work / f"ours{r}")
 
         base_dir = Path(builder.data_dir)
-        ours_dir = work / "ours" / "ltdata_rlds" / "1.0.0"
+        ours_dir = work / f"ours{rounds - 1}" / "ltdata_rlds" / "1.0.0"
         base_steps, ours_steps = decoded_steps(base_dir), decoded_steps(ours_dir)
         n_cmp = sum(len(v) for v in ours_steps.values())
         equal = base_steps == ours_steps and n_cmp == total
         size = lambda d: sum(p.stat().st_size for p in d.iterdir() if "-of-" in p.name)  # noqa: E731
+        t_base, t_ours = (statistics.median(w for w, _ in times[k]) for k in ("base", "ours"))
+        cpu = {k: statistics.median(c for _, c in v) * 1e3 / total for k, v in times.items()}
+        cores = {k: statistics.median(c / w for w, c in v) for k, v in times.items()}
         base_sps, ours_sps = total / t_base, total / t_ours
         ratio = ours_sps / base_sps
-        print(f"{'writer':<40} {'steps':>7} {'seconds':>8} {'steps/s':>9} {'MB':>7}")
-        print(f"{'TFDS GeneratorBasedBuilder (1 process)':<40} {total:>7} {t_base:>8.2f} {base_sps:>9.0f} {size(base_dir) / 1e6:>7.1f}")
-        print(f"{f'ltdata rlds.write_dataset ({args.workers} workers)':<40} {total:>7} {t_ours:>8.2f} {ours_sps:>9.0f} {size(ours_dir) / 1e6:>7.1f}")
-        print(f"ratio {ratio:.2f}x; equal output (same decoded steps, same order per episode): {equal} ({n_cmp} steps compared); "
-              f"{H}x{W} JPEG q{rlds.JPEG_QUALITY}")
+        print(f"{'writer':<40} {'steps':>7} {'seconds':>8} {'steps/s':>9} {'CPU ms/step':>12} {'cores':>6} {'MB':>7}")
+        print(f"{'TFDS GeneratorBasedBuilder (1 process)':<40} {total:>7} {t_base:>8.2f} {base_sps:>9.0f} "
+              f"{cpu['base']:>12.3f} {cores['base']:>6.2f} {size(base_dir) / 1e6:>7.1f}")
+        print(f"{f'ltdata rlds.write_dataset ({args.workers} workers)':<40} {total:>7} {t_ours:>8.2f} {ours_sps:>9.0f} "
+              f"{cpu['ours']:>12.3f} {cores['ours']:>6.2f} {size(ours_dir) / 1e6:>7.1f}")
+        per_round = [round(b[0] / o[0], 2) for b, o in zip(times["base"], times["ours"])]
+        print(f"ratio {ratio:.2f}x (median of {rounds} interleaved rounds; per round {per_round}; load average "
+              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs); equal output (same decoded steps, same order per "
+              f"episode): {equal} ({n_cmp} steps compared); {H}x{W} JPEG q{ours_spec.jpeg_quality}")
         print(json.dumps({"bench": "publish_rlds", "speedup_vs_tfds_builder": round(ratio, 3), "steps": total,
-                          "workers": args.workers, "equal_output": bool(equal), "target": TARGET,
+                          "workers": args.workers, "rounds": rounds, "cores_used": {k: round(v, 2) for k, v in cores.items()},
+                          "cpu_ms_per_step": {k: round(v, 3) for k, v in cpu.items()},
+                          "equal_output": bool(equal), "target": TARGET,
                           "met": bool(equal and ratio >= TARGET)}))
     finally:
         shutil.rmtree(work, ignore_errors=True)

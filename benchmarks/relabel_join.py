@@ -5,9 +5,11 @@ The store is written directly in the store layout (not timed): episodes.parquet,
 the store, built by the same ``pieces()`` function from realistic 18k-frame tables (30 Hz video,
 ~1 % dropped frames). Timed, in a child process with one worker and Arrow single-threaded: the
 whole ``ltdata relabel-join`` command (read 8 CSV batches, map, clean, merge, write), then a new
-batch (incremental) and an unchanged re-run. Beside it: the one-off cost of building the timeline
-index from real frame tables (ms per episode, paid once per ingested episode) and a per-row
-Python mapping of the same labels, for the ratio.
+batch (incremental) and an unchanged re-run (the fixed cost: imports, opening the store). Wall and
+CPU seconds are both shown: the machine may be shared, and CPU time is less sensitive to that.
+Beside it: the one-off cost of building the timeline index, from real frame tables and from the
+per-episode timeline files ingest writes (ms per episode), and a per-row Python mapping of the
+same labels, for the ratio.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -31,7 +34,7 @@ from _common import print_table, summary_line  # noqa: E402
 
 from ltdata.config import Pipeline  # noqa: E402
 from ltdata.labels.synthetic import BLOCKS, VERBS  # noqa: E402
-from ltdata.labels.timeline import INDEX_FILE, PIECE_SCHEMA, load_index, pieces  # noqa: E402
+from ltdata.labels.timeline import INDEX_FILE, PIECE_SCHEMA, load_index, pieces, write_episode_timeline, write_index  # noqa: E402
 from ltdata.stages.ingest import EPISODE_TABLE_SCHEMA, RUN_TABLE_SCHEMA  # noqa: E402
 from ltdata.store import FRAME_SCHEMA, Store, StoreInfo, atomic_write_json, atomic_write_parquet  # noqa: E402
 
@@ -79,8 +82,9 @@ def build_store(root: Path, n_eps: int, minutes: float, seed: int = 0) -> Path:
     index = pa.table({"episode_id": pa.array([e for e, _ in parts]).take(pa.array(ids)),
                       "fingerprint": pa.array([f"fp{i}" for i in range(n_eps)]).take(pa.array(ids)),
                       **{k: pa.array(v) for k, v in cols.items()}}, schema=PIECE_SCHEMA)
-    atomic_write_parquet(root / INDEX_FILE, index)
-    atomic_write_json((root / INDEX_FILE).with_suffix(".json"), [[e, f"fp{i}", int(p["first_frame"].size)] for i, (e, p) in enumerate(parts)])
+    write_index(root / INDEX_FILE, index)
+    atomic_write_json((root / INDEX_FILE).with_suffix(".json"), {"episodes": [e for e, _ in parts], "fingerprints": [f"fp{i}" for i in range(n_eps)],
+                                                                 "pieces": [int(p["first_frame"].size) for _, p in parts]})
     return root
 
 
@@ -117,14 +121,15 @@ import pyarrow as pa
 pa.set_cpu_count(1); pa.set_io_thread_count(1)
 from ltdata_cli.main import app
 args = json.loads(sys.argv[1])
-t = time.perf_counter()
+r0, t = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
 try:
     app(args, standalone_mode=False)
 except SystemExit as exc:
     if exc.code:
         raise
-wall = time.perf_counter() - t
-print("RESULT", json.dumps({"wall_s": wall, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+wall, r1 = time.perf_counter() - t, resource.getrusage(resource.RUSAGE_SELF)
+cpu = r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime
+print("RESULT", json.dumps({"wall_s": wall, "cpu_s": cpu, "peak_mb": r1.ru_maxrss / 1024}))
 """
 
 
@@ -136,8 +141,9 @@ def run_child(args: list[str]) -> dict:
     return json.loads(res.stdout.split("RESULT", 1)[1])
 
 
-def index_build_ms(root: Path, n: int, minutes: float) -> float:
-    """Cold timeline-index build from realistic frame tables (ms per episode)."""
+def index_build_ms(root: Path, n: int, minutes: float) -> tuple[float, float]:
+    """Cold timeline-index build (ms per episode): from realistic frame tables, and from the
+    per-episode timeline files ingest writes (what a store ingested by this version has)."""
     rng = np.random.default_rng(5)
     n_frames = int(minutes * 60 * FPS)
     eps = []
@@ -153,7 +159,14 @@ def index_build_ms(root: Path, n: int, minutes: float) -> float:
     Store.create(root, StoreInfo(control_rate_hz=5.0, pipeline={}))
     t = time.perf_counter()
     load_index(Store(root), pa.Table.from_pylist(eps))
-    return (time.perf_counter() - t) / n * 1e3
+    from_frames = (time.perf_counter() - t) / n * 1e3
+    for e in eps:
+        d = root / "episodes" / e["episode_id"]
+        write_episode_timeline(d, e["episode_id"], pq.read_table(d / "frames.main.parquet"), e["fingerprint"])
+    shutil.rmtree(root / Path(INDEX_FILE).parent)
+    t = time.perf_counter()
+    load_index(Store(root), pa.Table.from_pylist(eps))
+    return from_frames, (time.perf_counter() - t) / n * 1e3
 
 
 def naive_rate(store_root: Path, label_file: Path, limit: int) -> float:
@@ -207,25 +220,27 @@ def main() -> None:
     again = run_child(["relabel-join", str(store), *map(str, batches + extra), "--json"])
     meta = json.loads((store / "segments.json").read_text())
     segs = pq.read_metadata(store / "segments.parquet").num_rows
-    cold_ms = index_build_ms(work / "cold", 40 if a.quick else 100, minutes)
+    cold_ms, ingested_ms = index_build_ms(work / "cold", 40 if a.quick else 100, minutes)
     naive = naive_rate(store, batches[0], 3_000 if a.quick else 10_000)
     rate = n_labels / full["wall_s"]
-    rows = [
-        ("relabel-join, all batches (median of 3)", f"{n_labels:,}", f"{full['wall_s']:.2f}", f"{rate:,.0f}", f"{full['peak_mb']:.0f}"),
-        ("+ new batch (incremental)", f"{n_labels // 30:,}", f"{incr['wall_s']:.2f}", f"{n_labels // 30 / incr['wall_s']:,.0f}", f"{incr['peak_mb']:.0f}"),
-        ("unchanged re-run", "0", f"{again['wall_s']:.2f}", "-", f"{again['peak_mb']:.0f}"),
-        ("per-row Python mapping (ratio)", "subset", "-", f"{naive:,.0f}", "-"),
-    ]
+
+    def row(name: str, n: int, r: dict) -> tuple[str, ...]:
+        return (name, f"{n:,}", f"{r['wall_s']:.2f}", f"{r['cpu_s']:.2f}", f"{n / r['wall_s']:,.0f}" if n else "-", f"{r['peak_mb']:.0f}")
+
+    rows = [row("relabel-join, all batches (median of 3)", n_labels, full), row("+ new batch (incremental)", n_labels // 30, incr),
+            row("unchanged re-run (fixed cost)", 0, again), ("per-row Python mapping (ratio)", "subset", "-", "-", f"{naive:,.0f}", "-")]
     print_table(f"relabel-join: {n_eps:,} episodes x {minutes:g} min, {n_labels:,} labels in 8 CSV files "
                 f"(store generated in {gen_s:.0f} s, not timed; {segs:,} segments)",
-                rows, ("run", "labels", "wall s", "labels/s", "peak MB"))
-    print(f"  vectorized / per-row Python: {rate / naive:.1f}x; one-off timeline index from frame tables: {cold_ms:.1f} ms/episode "
-          f"({cold_ms * n_eps / 1e3:.0f} s for {n_eps:,} episodes, paid once per ingested episode)")
+                rows, ("run", "labels", "wall s", "cpu s", "labels/s", "peak MB"))
+    print(f"  vectorized / per-row Python: {rate / naive:.1f}x; labels per CPU second: {n_labels / full['cpu_s']:,.0f}")
+    print(f"  one-off timeline index per episode: {cold_ms:.1f} ms from frame tables ({cold_ms * n_eps / 1e3:.0f} s for {n_eps:,}), "
+          f"{ingested_ms:.1f} ms from the timeline files ingest writes ({ingested_ms * n_eps / 1e3:.0f} s)")
     walls = ", ".join(f"{r['wall_s']:.2f}" for r in runs)
     print(f"  files recorded: {len(meta['files'])}; all-batch runs: {walls} s; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    summary_line("relabel_join", labels_per_s=round(rate), peak_mb=round(full["peak_mb"]), incremental_s=round(incr["wall_s"], 2),
-                 index_ms_per_episode=round(cold_ms, 2), vs_per_row=round(rate / naive, 1), target=TARGET, met=rate >= TARGET)
+    summary_line("relabel_join", labels_per_s=round(rate), labels_per_cpu_s=round(n_labels / full["cpu_s"]), peak_mb=round(full["peak_mb"]),
+                 incremental_s=round(incr["wall_s"], 2), index_ms_per_episode=round(cold_ms, 2),
+                 index_ms_per_ingested_episode=round(ingested_ms, 2), vs_per_row=round(rate / naive, 1), target=TARGET, met=rate >= TARGET)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from .train import train_command
 from .publish import merge_command, publish_command, validate_command
 from .labels import labels_app, relabel_join_command, stats_command
 from .run import run_command
+from .collect import COLLECT_CONTEXT, collect_command
 
 app = typer.Typer(
     name="ltdata",
@@ -30,6 +31,7 @@ app.command("merge")(merge_command)
 app.command("relabel-join")(relabel_join_command)
 app.command("stats")(stats_command)
 app.command("run")(run_command)
+app.command("collect", context_settings=COLLECT_CONTEXT)(collect_command)
 app.add_typer(labels_app, name="labels")
 
 
@@ -37,14 +39,15 @@ app.add_typer(labels_app, name="labels")
 @user_errors
 def demo_command(
     out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="Where the demo writes everything."),
-    episodes: int = typer.Option(3, help="Synthetic episodes to generate."),
-    duration: float = typer.Option(20.0, help="Seconds per episode."),
-    workers: int = typer.Option(1, "--workers", "-j"),
+    minutes: float = typer.Option(1.0, help="Simulated minutes of play to collect."),
+    episode_minutes: float = typer.Option(0.5, help="Longest collect episode (minutes)."),
+    train_steps: int = typer.Option(15, help="Optimizer steps of the short training run."),
+    workers: int = typer.Option(2, "--workers", "-j"),
 ) -> None:
-    """End-to-end demo on built-in simulated data."""
+    """End-to-end demo on built-in simulated data: collect, ingest, relabel, publish, train, eval."""
     from ltdata.demo import run_demo
 
-    run_demo(out, episodes=episodes, duration_s=duration, workers=workers,
+    run_demo(out, minutes=minutes, episode_minutes=episode_minutes, train_steps=train_steps, workers=workers,
              say=lambda s: console.print(s, highlight=False, soft_wrap=True))
 
 

@@ -8,9 +8,6 @@ from typing import Optional
 
 import typer
 
-from ltdata.policy.text_encoders import TextEncoderSpec
-from ltdata.policy.train import load_train_config, train
-
 from .common import console, out, progress_bar, user_errors
 
 
@@ -30,6 +27,9 @@ def train_command(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Train the LAVA policy on a LeRobot v3.0 dataset (Adam 1e-3, MSE on normalized actions)."""
+    from ltdata.policy.text_encoders import TextEncoderSpec  # torch: imported only when training
+    from ltdata.policy.train import load_train_config, train
+
     cfg = load_train_config(config)
     if steps is not None:
         cfg.steps = steps

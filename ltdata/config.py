@@ -52,7 +52,7 @@ class LatencyEstimationConfig:
     max_s: float = 0.5
     max_stderr_s: float = 0.005  # confidence: spread of the per-block lags / sqrt(blocks)
     blocks: int = 6
-    diff_threshold: int = 6  # grey levels; smaller differences are codec noise
+    diff_threshold: int = 20  # grey levels; smaller differences are codec noise and shading
     width: int = 160  # motion energy is computed on a grey image about this wide
 
 
@@ -113,6 +113,7 @@ class RldsConfig:
     version: str = "1.0.0"
     variant: Literal["tfrecord", "array_record"] = "tfrecord"  # array_record: readable without TensorFlow
     shard_size_mb: float = 256.0  # a shard closes once it holds at least this much
+    jpeg_quality: int = 95  # JPEG quality (1..100) of every image ltdata writes (~12.5 KB per 180x320 frame at 95)
 
 
 @dataclass

@@ -115,7 +115,7 @@ def test_shuffled_stream_is_deterministic_and_complete(toy_dataset):
     cfg = LoaderConfig(shuffle_buffer=16, seed=3)
 
     def keys(stream: WindowStream, workers: int) -> list[tuple[int, int]]:
-        return [(int(i["episode"]), int(i["step"])) for i in _items(stream, workers)]
+        return [(int(i["episode"]), int(i["step"])) for i in _items(stream, workers, batch=1)]
 
     s = WindowStream(ds, ds.episodes, cfg, True, SIZE, 4)
     a, b = _items(s, 2), _items(s, 2)

@@ -12,6 +12,7 @@ import torch
 from ltdata.errors import LtdataError
 from ltdata.policy.checkpoint import load_policy
 from ltdata.policy.lava import LavaConfig
+from ltdata.policy.loader import LeRobotDatasetInfo
 from ltdata.policy.protocol import Policy
 from ltdata.policy.text_encoders import TextEncoderSpec, build_text_encoder
 from ltdata.policy.toy_dataset import GOALS
@@ -35,10 +36,12 @@ def _metrics(run: Path) -> list[dict]:
 
 
 def test_tiny_overfit_loss_falls_tenfold(toy_dataset, tmp_path):  # noqa: F811
-    cfg = tiny_config(120)
+    cfg = tiny_config(150)
     cfg.model.dropout = 0.0
-    cfg.batch_size = 8
     cfg.loader.val_fraction = 0.25  # 3 training episodes, about 30 samples
+    train_eps, _ = LeRobotDatasetInfo(toy_dataset).split(cfg.loader.val_fraction)
+    cfg.batch_size = sum(e.length for e in train_eps)  # one full batch per step: a clean overfit
+    cfg.loader.cache_dir = str(tmp_path / "frames")  # each step is an epoch: decode once
     result = train(toy_dataset, tmp_path / "run", cfg)
     losses = [r["train_loss"] for r in _metrics(tmp_path / "run") if "train_loss" in r]
     assert losses[0] / losses[-1] >= 10, losses
@@ -99,7 +102,8 @@ def test_resume_equals_an_uninterrupted_run(toy_dataset, tmp_path):  # noqa: F81
     assert wa.keys() == wb.keys()
     for k in wa:
         torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0)
-    assert [r["step"] for r in _metrics(tmp_path / "b")] == [r["step"] for r in _metrics(tmp_path / "a")]
+    later = lambda run: [r for r in _metrics(run) if r["step"] > 4]  # noqa: E731
+    assert [r["step"] for r in later(tmp_path / "b")] == [r["step"] for r in later(tmp_path / "a")] == [5, 8, 8]
 
 
 def test_resume_with_other_settings_is_refused(toy_dataset, tmp_path):  # noqa: F811
@@ -194,7 +198,7 @@ def test_cli_train_runs_and_reports(toy_dataset, tmp_path):  # noqa: F811
     res = CliRunner().invoke(app, ["train", "--dataset", str(toy_dataset), "--out", str(tmp_path / "run"),
                                    "--config", str(conf), "--steps", "2", "--image-size", "45x80", "--json"])
     assert res.exit_code == 0, res.output
-    summary = json.loads(res.stdout.strip().splitlines()[-1] if "\n" in res.stdout.strip() else res.stdout)
+    summary = json.loads(res.stdout)
     assert summary["steps"] == 2 and Path(summary["checkpoint"]).is_dir()
     res = CliRunner().invoke(app, ["train", "--dataset", str(tmp_path), "--out", str(tmp_path / "x")])
     assert res.exit_code == 2 and "not a LeRobot v3.0 dataset" in res.output

@@ -11,19 +11,22 @@ Dataset: ``DATA_DIR/<name>/<version>/``, loadable with ``tfds.builder_from_direc
 ``tfds.builder(name, data_dir=DATA_DIR)`` (ArrayRecord: ``tfds.data_source``). One RLDS episode
 per output episode; the step/terminal conventions are in docs/rlds.md and :func:`step_flags`.
 
-Parallelism without Beam (:func:`write_dataset`): worker processes JPEG-encode and serialize
-whole episodes; the parent writes them in input order and closes a shard once it holds
+Parallelism without Beam (:func:`write_dataset`, and the publish stage's workers through
+:class:`RldsFormat`): worker processes JPEG-encode and serialize whole episodes; the parent only
+appends the serialized bytes to shards in input order and closes a shard once it holds
 ``shard_bytes``, so the shards are the same for any number of workers. Only a bounded window of
 episodes is in flight. TensorFlow and TFDS are imported lazily: ``ltdata`` imports without them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
 import multiprocessing
 import os
+import shutil
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -31,21 +34,21 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from .. import schema
+from ..config import RldsConfig
 from ..errors import LtdataError, RejectError
 from ..schema import INSTRUCTION_LENGTH, Reason, Reject
 
 if TYPE_CHECKING:  # the publish stage imports this module; only its types are needed here
-    from ..config import Pipeline, RldsConfig
+    from ..config import Pipeline
     from ..stages.publish import Job, PublishedEpisode
+    from ..store import Store
 
 STAGE = "rlds"
-JPEG_QUALITY = 95  # one quality for every RLDS image ltdata writes (FACTS: ~12.5 KB per 180x320 frame)
+JPEG_QUALITY = RldsConfig.jpeg_quality  # the default; a pipeline sets it with [rlds] jpeg_quality
 VARIANT_SUFFIX = {"tfrecord": "tfrecord", "array_record": "array_record"}
-IMAGE_COLUMN = "image"  # column of the per-episode JPEG piece files (publish) and image records (import)
+IMAGE_COLUMN = "image"  # column of the image records files an RLDS import writes
 
 # Episode metadata ltdata writes: name -> kind ("text" | "int" | "float").
 EPISODE_METADATA = {
@@ -153,7 +156,9 @@ class RldsSpec:
     variant: str = "tfrecord"
     shard_bytes: int = 256 << 20
     jpeg_quality: int = JPEG_QUALITY
-    metadata: tuple[tuple[str, str], ...] = ()  # extra dataset metadata (JSON-encoded values)
+
+    def __post_init__(self) -> None:
+        check_jpeg_quality(self.jpeg_quality)
 
     @property
     def dataset_dir(self) -> str:
@@ -161,6 +166,11 @@ class RldsSpec:
 
     def image_keys(self) -> dict[str, str]:
         return {cam: schema.rlds_image_key(cam, i == 0) for i, cam in enumerate(self.cameras)}
+
+
+def check_jpeg_quality(q: Any) -> None:
+    if isinstance(q, bool) or not isinstance(q, int) or not 1 <= q <= 100:
+        raise LtdataError(f"[rlds] jpeg_quality {q!r}: must be an integer in 1..100")
 
 
 def _set_path(tree: dict[str, Any], path: str, value: Any) -> None:
@@ -206,22 +216,25 @@ class RldsEpisode:
         return len(self.instructions)
 
 
-_BUILT: dict[RldsSpec, tuple[Any, Any]] = {}  # per process: TFDS features are slow to build
+_BUILT: dict[tuple[int, int, tuple[str, ...]], tuple[Any, Any]] = {}  # per process: building TFDS features is slow
+
+
+def built_features(spec: RldsSpec) -> tuple[Any, Any]:
+    """(FeaturesDict, TFDS ExampleSerializer) of `spec`, built once per process (forked workers inherit them)."""
+    key = (spec.height, spec.width, spec.cameras)  # everything build_features reads
+    if key not in _BUILT:
+        features = build_features(spec)  # imports TFDS (with a clear error when it is missing)
+        from tensorflow_datasets.core.example_serializer import ExampleSerializer
+
+        _BUILT[key] = (features, ExampleSerializer(features.get_serialized_info()))
+    return _BUILT[key]
 
 
 class EpisodeEncoder:
-    """Episode -> serialized TFDS example. Picklable (only the spec travels); features built once per process."""
+    """Episode -> serialized TFDS example. Picklable (only the spec travels)."""
 
     def __init__(self, spec: RldsSpec):
         self.spec = spec
-
-    def _features(self) -> tuple[Any, Any]:
-        if self.spec not in _BUILT:
-            from tensorflow_datasets.core.example_serializer import ExampleSerializer
-
-            features = build_features(self.spec)
-            _BUILT[self.spec] = (features, ExampleSerializer(features.get_serialized_info()))
-        return _BUILT[self.spec]
 
     def encode(self, ep: RldsEpisode, where: str = "") -> bytes:
         spec, n = self.spec, ep.n_steps
@@ -263,7 +276,7 @@ class EpisodeEncoder:
             steps.append(step)
         defaults = {"text": "", "int": 0, "float": 0.0}
         meta = {k: ep.metadata.get(k, defaults[kind]) for k, kind in EPISODE_METADATA.items()}
-        features, serializer = self._features()
+        features, serializer = built_features(spec)
         example = features.encode_example({schema.RLDS_STEPS: steps, schema.RLDS_EPISODE_METADATA: meta})
         # deterministic: protobuf map order otherwise varies between processes (shards must not depend on workers)
         return serializer.get_tf_example(example).SerializeToString(deterministic=True)
@@ -314,7 +327,9 @@ class ShardWriter:
         s.bytes[-1] += len(record)
 
     def finish(self, description: str = "", metadata: dict[str, Any] | None = None) -> dict[str, int]:
-        """Name the shards, write dataset_info.json/features.json/metadata.json; episodes per split."""
+        """Name the shards, write dataset_info.json/features.json/metadata.json once; episodes per split.
+
+        No read-back check (TFDS' ``check_data`` builds a tf.data pipeline, ~0.5 s): the tests load what we write."""
         if not self.splits:
             raise LtdataError(f"{self.dir}: no episodes to write")
         tfds = _tfds()
@@ -328,12 +343,11 @@ class ShardWriter:
             for i, path in enumerate(s.paths):
                 path.rename(template.sharded_filepath(shard_index=i, num_shards=len(s.paths)))
             infos.append(tfds.core.SplitInfo(name=split, shard_lengths=list(s.lengths), num_bytes=sum(s.bytes)))
-        meta = {"control_rate_hz": self.spec.control_rate_hz, **{k: json.loads(v) for k, v in self.spec.metadata},
-                **(metadata or {})}
+        meta = {"control_rate_hz": self.spec.control_rate_hz, **(metadata or {})}
         try:
             tfds.folder_dataset.write_metadata(
-                data_dir=self.dir, features=build_features(self.spec), split_infos=infos, version=self.spec.version,
-                check_data=self.spec.variant == "tfrecord", description=description,
+                data_dir=self.dir, features=built_features(self.spec)[0], split_infos=infos, version=self.spec.version,
+                check_data=False, description=description,
                 metadata=tfds.core.MetadataDict(meta))
         except Exception as exc:
             raise LtdataError(f"{self.dir}: TFDS rejected the dataset metadata: {exc}") from exc
@@ -349,23 +363,33 @@ class _EncodeTask:
     build: Callable[[Any], RldsEpisode]
     item: Any
     where: str
+    piece: Path | None  # where a worker process leaves the record (None: return the bytes)
 
 
-def _encode_task(task: _EncodeTask) -> tuple[str, bytes, int] | Reject:
-    """Runs in a worker; a bad episode comes back as its Reject (exceptions do not pickle well)."""
+def _encode_task(task: _EncodeTask) -> tuple[str, bytes | Path, int] | Reject:
+    """Runs in a worker; a bad episode comes back as its Reject (exceptions do not pickle well).
+
+    A worker process writes the record to a piece file and returns its path: records of ~12 KB
+    per step through the result pipe (64 KB at a time) would make every worker wait for the
+    parent to be scheduled, which on a busy machine stalls the workers."""
     try:
         ep = task.build(task.item)
-        return ep.split, task.encoder.encode(ep, task.where), ep.n_steps
+        record = task.encoder.encode(ep, task.where)
     except RejectError as exc:
         return exc.reject
+    if task.piece is None:
+        return ep.split, record, ep.n_steps
+    task.piece.write_bytes(record)
+    return ep.split, task.piece, ep.n_steps
 
 
 def _ordered_map(fn: Callable[[Any], Any], items: Iterable[Any], workers: int) -> Iterator[Any]:
     """fn over items in input order; at most 2 x workers tasks in flight (bounded memory).
 
     Workers are forked where the OS can (Linux): a spawned worker spends seconds importing TFDS,
-    longer than many datasets take to write. Forking is safe here although the parent may hold
-    TensorFlow: the workers run only PIL and TFDS' TensorFlow-free serializer, never TensorFlow."""
+    longer than many datasets take to write; forked ones inherit the parent's built features.
+    Forking is safe here although the parent may hold TensorFlow: the workers run only PIL and
+    TFDS' TensorFlow-free serializer, never TensorFlow."""
     if workers <= 1:
         yield from map(fn, items)
         return
@@ -395,17 +419,27 @@ def write_dataset(data_dir: str | Path, spec: RldsSpec, items: Iterable[Any], bu
     each episode inside a worker, so items can be cheap references to frames elsewhere."""
     writer = ShardWriter(data_dir, spec)
     encoder = EpisodeEncoder(spec)
+    built_features(spec)  # before the workers fork: they inherit the features instead of each building them
     episodes = steps = 0
-    tasks = (_EncodeTask(encoder, build, item, f"episode {i}") for i, item in enumerate(items))
-    for result in _ordered_map(_encode_task, tasks, workers):
-        if isinstance(result, Reject):
-            raise RejectError(result.stage, result.file, result.record, result.reason, result.message)
-        split, record, n = result
-        writer.add(split, record)
-        episodes += 1
-        steps += n
-        if progress:
-            progress(n)
+    pieces = writer.dir / ".pieces"  # records on their way from the workers to the shards
+    pieces.mkdir(exist_ok=True)
+    tasks = (_EncodeTask(encoder, build, item, f"episode {i}", pieces / f"{i:09d}" if workers > 1 else None)
+             for i, item in enumerate(items))
+    try:
+        for result in _ordered_map(_encode_task, tasks, workers):
+            if isinstance(result, Reject):
+                raise RejectError(result.stage, result.file, result.record, result.reason, result.message)
+            split, record, n = result
+            if isinstance(record, Path):
+                record, path = record.read_bytes(), record
+                path.unlink()
+            writer.add(split, record)
+            episodes += 1
+            steps += n
+            if progress:
+                progress(n)
+    finally:
+        shutil.rmtree(pieces, ignore_errors=True)
     splits = writer.finish(description, metadata)
     return WriteSummary(episodes, steps, splits, writer.dir)
 
@@ -500,33 +534,29 @@ def iter_episodes(builder: Any, split: str, image_keys: Iterable[str]) -> Iterat
 # ---------------------------------------------------------------------------- the publish format
 
 
-def _piece_path(work_dir: Path, key: str, camera: str) -> Path:
-    return work_dir / camera / f"{hashlib.blake2b(key.encode(), digest_size=10).hexdigest()}.jpeg.parquet"
-
-
 class _RldsSink:
-    """Worker side: JPEG-encodes each frame as it arrives (the costly part, in parallel), one piece file per camera."""
+    """Worker side of `publish --format rlds`: JPEG-encodes each frame as it arrives and, once the
+    episode is complete, serializes it (TFDS) into one record piece file. Everything costly runs
+    in the publish workers; the parent only appends the bytes to shards."""
 
-    def __init__(self, work_dir: Path, key: str, quality: int):
-        self.dir, self.key, self.quality = work_dir, key, quality
+    def __init__(self, spec: RldsSpec, work_dir: Path, key: str):
+        self.spec, self.key = spec, key
+        self.path = work_dir / f"{hashlib.blake2b(key.encode(), digest_size=10).hexdigest()}.record"
         self.frames: dict[str, list[bytes]] = {}
 
     def add_frame(self, camera: str, rgb: np.ndarray) -> None:
-        self.frames.setdefault(camera, []).append(encode_jpeg(rgb, self.quality))
+        self.frames.setdefault(camera, []).append(encode_jpeg(rgb, self.spec.jpeg_quality))
 
-    def finish(self) -> dict[str, Any]:
-        from ..store import atomic_write_parquet
+    def finish(self, episode: PublishedEpisode) -> dict[str, Any]:
+        from ..store import atomic_write_bytes
 
-        pieces = {}
-        for cam, frames in self.frames.items():
-            path = _piece_path(self.dir, self.key, cam)
-            atomic_write_parquet(path, pa.table({IMAGE_COLUMN: pa.array(frames, pa.binary())}))
-            pieces[cam] = str(path)
-        return {"pieces": pieces}
+        rec = _published_episode(episode, self.frames, self.spec.cameras[0])
+        atomic_write_bytes(self.path, EpisodeEncoder(self.spec).encode(rec, self.key))
+        return {"pieces": {"record": str(self.path)}, "split": rec.split, "steps": rec.n_steps,
+                "tasks": sorted({t for t in rec.instructions if t})}
 
     def abort(self) -> None:
-        for cam in self.frames:
-            _piece_path(self.dir, self.key, cam).unlink(missing_ok=True)
+        self.path.unlink(missing_ok=True)
 
 
 def step_instructions(planned_task: str, n: int, first_step: int, segments: list[dict[str, Any]] | None) -> list[str]:
@@ -542,19 +572,38 @@ def step_instructions(planned_task: str, n: int, first_step: int, segments: list
 
 
 class RldsFormat:
-    """`ltdata publish --format rlds`: plugs into the publish stage's DatasetFormat interface."""
+    """`ltdata publish --format rlds`: plugs into the publish stage's DatasetFormat interface.
+
+    The registry holds an unbound instance; :meth:`bind` gives the configured one that travels
+    (pickled) to the publish workers, whose sinks serialize episodes with the same spec."""
 
     name = "rlds"
 
-    def __init__(self, config: RldsConfig | None = None):
-        self.config = config
+    def __init__(self, config: RldsConfig | None = None, primary: str = ""):
+        self.config = config or RldsConfig()
+        self.primary = primary  # the store's primary camera: it becomes observation/rgb
 
-    def bind(self, pipeline: Pipeline) -> RldsFormat:
-        """A copy configured by the pipeline's [rlds] section (name, version, variant, shard size)."""
-        return RldsFormat(pipeline.rlds)
+    def bind(self, pipeline: Pipeline, store: Store) -> RldsFormat:
+        """A copy configured by the pipeline's [rlds] section and the store's primary camera."""
+        rows = store.episodes().select(["primary_camera"]).to_pylist()
+        check_jpeg_quality(pipeline.rlds.jpeg_quality)  # before any work starts, not in a worker
+        return RldsFormat(pipeline.rlds, rows[0]["primary_camera"] if rows else "")
+
+    def settings(self) -> dict[str, Any]:
+        """What the serialized records depend on beyond the publish job (part of the publish fingerprints)."""
+        return {"rlds": dataclasses.asdict(self.config), "primary": self.primary}
+
+    def spec_for(self, width: int, height: int, cameras: tuple[str, ...], fps: float = 0.0) -> RldsSpec:
+        cfg = self.config
+        cams = (self.primary, *[c for c in cameras if c != self.primary]) if self.primary in cameras else cameras
+        return RldsSpec(cfg.name, cfg.version, width, height, tuple(cams), float(fps), cfg.variant,
+                        int(cfg.shard_size_mb * (1 << 20)), cfg.jpeg_quality)
+
+    def spec(self, job: Job) -> RldsSpec:
+        return self.spec_for(job.width, job.height, job.cameras, job.fps)
 
     def sink(self, job: Job, work_dir: Path, key: str) -> _RldsSink:
-        return _RldsSink(work_dir, key, JPEG_QUALITY)
+        return _RldsSink(self.spec(job), work_dir, key)
 
     def is_dataset(self, path: Path) -> bool:
         try:
@@ -567,46 +616,31 @@ class RldsFormat:
         raise LtdataError(f"{path}: --append is not supported for RLDS datasets; publish the store again (the "
                           "output does not depend on --workers, so a full re-publish gives the same shards)")
 
-    def spec(self, job: Job, primary: str, info: dict[str, Any]) -> RldsSpec:
-        from ..config import RldsConfig
-
-        cfg = self.config or RldsConfig()
-        cams = (primary, *[c for c in job.cameras if c != primary]) if primary in job.cameras else job.cameras
-        extra = {"ltdata": {k: info[k] for k in ("ltdata_fingerprint", "layout", "split_rule", "validation_share", "store")
-                            if k in info}}
-        return RldsSpec(cfg.name, cfg.version, job.width, job.height, tuple(cams), float(job.fps), cfg.variant,
-                        int(cfg.shard_size_mb * (1 << 20)), JPEG_QUALITY,
-                        tuple((k, json.dumps(v, sort_keys=True)) for k, v in extra.items()))
-
     def write(self, root: Path, job: Job, episodes: Iterator[PublishedEpisode], info: dict[str, Any],
               append_from: Path | None) -> dict[str, Any]:
         if append_from is not None:
             self.published_keys(append_from)
-        primary = job.cameras[0] if job.cameras else ""
-        if info.get("store"):
-            from ..store import Store
-
-            rows = Store(info["store"]).episodes().select(["primary_camera"]).to_pylist()
-            primary = rows[0]["primary_camera"] if rows else primary
-        spec = self.spec(job, primary, info)
-        writer, encoder = ShardWriter(root, spec), EpisodeEncoder(spec)
+        spec = self.spec(job)
+        writer = ShardWriter(root, spec)
         n_eps = n_steps = 0
         tasks: set[str] = set()
         for ep in episodes:
-            rec = _published_episode(ep, spec.cameras[0])
-            writer.add(rec.split, encoder.encode(rec, ep.planned.key))
+            art = ep.artifacts
+            writer.add(art["split"], Path(art["pieces"]["record"]).read_bytes())
             n_eps += 1
-            n_steps += rec.n_steps
-            tasks.update(t for t in rec.instructions if t)
+            n_steps += art["steps"]
+            tasks.update(art["tasks"])
         if n_eps == 0:
             return {"episodes": 0, "frames": 0, "tasks": 0, "splits": {}}
-        splits = writer.finish(f"Language-conditioned robot episodes published by ltdata ({info.get('layout', '')} layout).")
+        extra = {"ltdata": {k: info[k] for k in ("ltdata_fingerprint", "layout", "split_rule", "validation_share", "store")
+                            if k in info}}
+        splits = writer.finish(f"Language-conditioned robot episodes published by ltdata ({info.get('layout', '')} layout).",
+                               extra)
         return {"episodes": n_eps, "frames": n_steps, "tasks": len(tasks), "splits": splits}
 
 
-def _published_episode(ep: PublishedEpisode, primary: str) -> RldsEpisode:
+def _published_episode(ep: PublishedEpisode, frames: dict[str, list[bytes]], primary: str) -> RldsEpisode:
     p = ep.planned
-    images = {cam: pq.read_table(path).column(IMAGE_COLUMN).to_pylist() for cam, path in ep.artifacts["pieces"].items()}
     prov = p.provenance
     latency = json.loads(ep.sidecar.get("latency_s", "{}"))
     collect = "segments" in prov
@@ -617,6 +651,5 @@ def _published_episode(ep: PublishedEpisode, primary: str) -> RldsEpisode:
             "segment_id": prov.get("segment_id") or "", "instruction_raw": prov.get("instruction_raw") or "",
             "latency_s": float(latency.get(primary, 0.0)),
             "segments": json.dumps(segments, sort_keys=True) if collect else ""}
-    return RldsEpisode(p.split, images, ep.vectors, step_instructions(p.task, ep.length, p.first_step, segments),
+    return RldsEpisode(p.split, frames, ep.vectors, step_instructions(p.task, ep.length, p.first_step, segments),
                        terminal=not collect, metadata=meta)
-

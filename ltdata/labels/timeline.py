@@ -5,8 +5,10 @@ far too many to read on every relabel-join. Both columns a label needs (video ti
 time) are straight lines in the frame number between drops, so each episode is stored as a few
 linear pieces: a piece breaks wherever a frame-to-frame step is irregular (a drop, a VFR step),
 and a piece whose line misses any frame by more than ``TOLERANCE_NS`` is stored frame by frame.
-The index is built once per episode from its frame table and cached in the store, keyed by the
-episode fingerprint, so later label batches only read the cache.
+Ingest writes each episode's pieces beside its frame table (``write_episode_timeline``, in its
+workers); the index gathers them (or builds them from the frame table where there are none) once
+per episode and caches them in the store, keyed by the episode fingerprint, so later label batches
+only read (memory-map) the cache.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from ..store import Store, atomic_write_json, atomic_write_parquet
 
 TOLERANCE_NS = 1_000  # every frame's time is reproduced within 1 us
 INDEX_FILE = "label_index/timelines.parquet"
+EPISODE_TIMELINE = "timeline.parquet"  # in each episode directory, written by ingest
 
 PIECE_SCHEMA = pa.schema([
     ("episode_id", pa.string()),
@@ -76,8 +79,8 @@ def pieces(capture_ns: np.ndarray, video_ns: np.ndarray) -> dict[str, np.ndarray
             "video0_ns": video_ns[starts], "video_step_ns": vstep.astype(np.float64)}
 
 
-def episode_pieces(store: Store, episode_id: str, camera: str, fp: str) -> pa.Table:
-    frames = store.frames(episode_id, camera).select(["video_time_s", "capture_ns"])
+def timeline_table(episode_id: str, frames: pa.Table, fp: str) -> pa.Table:
+    """One episode's pieces (PIECE_SCHEMA) from its primary camera's frame table."""
     capture = frames.column("capture_ns").to_numpy().astype(np.int64)
     video = np.rint(frames.column("video_time_s").to_numpy() * 1e9).astype(np.int64)
     p = pieces(capture, video)
@@ -87,43 +90,69 @@ def episode_pieces(store: Store, episode_id: str, camera: str, fp: str) -> pa.Ta
     return pa.table(cols, schema=PIECE_SCHEMA)
 
 
+def write_episode_timeline(episode_dir: Path, episode_id: str, frames: pa.Table, fp: str) -> None:
+    """Called by ingest while it writes an episode: its pieces, so relabel-join's index build reads
+    this small file instead of the frame table (the cost is paid once, in ingest's workers)."""
+    atomic_write_parquet(Path(episode_dir) / EPISODE_TIMELINE, timeline_table(episode_id, frames, fp))
+
+
+def episode_pieces(store: Store, episode_id: str, camera: str, fp: str) -> pa.Table:
+    """The episode's pieces: from the file ingest wrote when it is for this fingerprint, else from the frames."""
+    written = store.episode_dir(episode_id) / EPISODE_TIMELINE
+    if written.exists():
+        table = pq.read_table(written, use_threads=False)
+        if table.schema.equals(PIECE_SCHEMA) and table.num_rows and pc.all(pc.equal(table.column("fingerprint"), fp)).as_py():
+            return table
+    return timeline_table(episode_id, store.frames(episode_id, camera).select(["video_time_s", "capture_ns"]), fp)
+
+
+def write_index(path: Path, index: pa.Table) -> None:
+    """The index as read fastest: numeric columns plain and uncompressed (memory-mapped on read)."""
+    atomic_write_parquet(path, index, compression="none", use_dictionary=["episode_id", "fingerprint"],
+                         write_statistics=["episode_id", "first_frame"])
+
+
 def load_index(store: Store, episodes: pa.Table, progress=None) -> tuple[pa.Table, np.ndarray, int]:
     """Timeline pieces of every episode, (re)building the cache for new or changed episodes.
 
     Returns the pieces (sorted by episode id, then first frame; numeric columns only), the number
     of pieces per episode in sorted-id order, and how many episodes were (re)built. The sidecar
-    ``timelines.json`` lists (episode, fingerprint, pieces) so an up-to-date cache is read as is.
+    ``timelines.json`` holds the episodes, their fingerprints and piece counts (three lists in
+    sorted-id order), so an up-to-date cache is read as is.
     """
     path = store.root / INDEX_FILE
     side = path.with_suffix(".json")
-    want = dict(zip(episodes.column("episode_id").to_pylist(), episodes.column("fingerprint").to_pylist()))
-    order = sorted(want)
-    have: dict[str, tuple[str, int]] = {}
-    if path.exists() and side.exists():
-        have = {e: (fp, n) for e, fp, n in json.loads(side.read_text())}
-    stale = [e for e in order if have.get(e, ("", 0))[0] != want[e]]
+    eps = episodes.select(["episode_id", "fingerprint", "primary_camera"]).sort_by("episode_id")
+    order, fps = eps.column("episode_id").to_pylist(), eps.column("fingerprint").to_pylist()
+    have = json.loads(side.read_text()) if path.exists() and side.exists() else {}
+    have = have if isinstance(have, dict) else {}
     numeric = [f.name for f in PIECE_SCHEMA if f.name not in ("episode_id", "fingerprint")]
-    if not stale and len(have) == len(order):
-        return pq.read_table(path, columns=numeric, use_threads=False), np.array([have[e][1] for e in order], np.int64), 0
-    cached = pq.read_table(path, use_threads=False) if have else PIECE_SCHEMA.empty_table()
-    keep = pa.array([e for e in order if e not in set(stale)], pa.string())
+    if have.get("episodes") == order and have.get("fingerprints") == fps:  # memory-mapped: columns used in place
+        return pq.read_table(path, columns=numeric, use_threads=False, memory_map=True), np.array(have["pieces"], np.int64), 0
+    had = dict(zip(have.get("episodes", []), have.get("fingerprints", [])))
+    stale = [(e, fp, cam) for e, fp, cam in zip(order, fps, eps.column("primary_camera").to_pylist()) if had.get(e) != fp]
+    stale_ids = {e for e, _, _ in stale}
+    keep = pa.array([e for e in order if e in had and e not in stale_ids], pa.string())
+    cached = pq.read_table(path, use_threads=False) if len(keep) else PIECE_SCHEMA.empty_table()
     parts = [cached.filter(pc.is_in(cached.column("episode_id"), keep))] if cached.num_rows else []
-    primary = dict(zip(episodes.column("episode_id").to_pylist(), episodes.column("primary_camera").to_pylist()))
-    for eid in stale:
-        parts.append(episode_pieces(store, eid, primary[eid], want[eid]))
+    for eid, fp, cam in stale:
+        parts.append(episode_pieces(store, eid, cam, fp))
         if progress:
             progress(1)
     index = pa.concat_tables(parts or [PIECE_SCHEMA.empty_table()]).sort_by([("episode_id", "ascending"), ("first_frame", "ascending")])
-    counts = pc.value_counts(index.column("episode_id").combine_chunks()) if index.num_rows else []
-    n_of = {c["values"].as_py(): c["counts"].as_py() for c in counts}
-    atomic_write_parquet(path, index)
-    atomic_write_json(side, [[e, want[e], int(n_of.get(e, 0))] for e in order])
-    return index.select(numeric), np.array([n_of.get(e, 0) for e in order], np.int64), len(stale)
+    codes = pc.index_in(index.column("episode_id"), pa.array(order, pa.string())).to_numpy(zero_copy_only=False)
+    counts = np.bincount(codes.astype(np.int64), minlength=len(order)) if index.num_rows else np.zeros(len(order), np.int64)
+    write_index(path, index)
+    atomic_write_json(side, {"episodes": order, "fingerprints": fps, "pieces": counts.tolist()})
+    return index.select(numeric), counts, len(stale)
 
 
 @dataclass
 class Timelines:
-    """Vectorized lookups over the pieces of many episodes (episode codes index `episode_ids`)."""
+    """Vectorized lookups over the pieces of many episodes (episode codes index `episode_ids`).
+
+    Lookups take episode codes and values as arrays; they are fastest with the queries grouped by
+    episode (the searches then walk the keys in order)."""
 
     episode_ids: list[str]
     first_frame: np.ndarray
@@ -132,10 +161,13 @@ class Timelines:
     capture_step: np.ndarray
     video0: np.ndarray
     video_step: np.ndarray
-    piece_start: np.ndarray  # per episode: its first piece
     n_frames: np.ndarray  # per episode
     video_end_ns: np.ndarray  # per episode: video time of the last frame
     frame_ns: np.ndarray  # per episode: typical frame period on the video timeline
+    frame_offset: np.ndarray  # per episode: frames of all earlier episodes (global frame numbers)
+    frame_key: np.ndarray  # per piece: its first frame, global
+    video_offset: np.ndarray  # per episode: one global video timeline, episodes one after another
+    video_key: np.ndarray  # per piece: its first frame's time on that global timeline
 
     @classmethod
     def from_index(cls, index: pa.Table, counts: np.ndarray, episode_ids: list[str]) -> Timelines:
@@ -145,7 +177,7 @@ class Timelines:
         v0 = index.column("video0_ns").to_numpy()
         vs = index.column("video_step_ns").to_numpy()
         n_eps = len(episode_ids)
-        piece_start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        piece_start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
         last = piece_start + counts - 1
         has = counts > 0
         n_frames = np.zeros(n_eps, np.int64)
@@ -153,33 +185,22 @@ class Timelines:
         n_frames[has] = ff[last[has]] + nf[last[has]]
         video_end[has] = v0[last[has]] + np.rint((nf[last[has]] - 1) * vs[last[has]]).astype(np.int64)
         frame_ns = np.where(n_frames > 1, video_end / np.maximum(n_frames - 1, 1), 1e9 / 30)
+        frame_offset = np.concatenate([[0], np.cumsum(n_frames)[:-1]])
+        video_offset = np.concatenate([[0], np.cumsum(video_end + 1)[:-1]])
+        episode_of_piece = np.repeat(np.arange(n_eps), counts)
         return cls(episode_ids, ff, nf, index.column("capture0_ns").to_numpy(), index.column("capture_step_ns").to_numpy(), v0, vs,
-                   piece_start, n_frames, video_end, frame_ns)
-
-    @staticmethod
-    def _last_le(keys: np.ndarray, queries: np.ndarray) -> np.ndarray:
-        """searchsorted(keys, queries, 'right') - 1, with the queries sorted first (cache-friendly)."""
-        order = np.argsort(queries, kind="stable")
-        out = np.empty(queries.size, np.int64)
-        out[order] = np.searchsorted(keys, queries[order], side="right") - 1
-        return out
-
-    def _per_piece(self, per_episode: np.ndarray) -> np.ndarray:
-        return np.repeat(per_episode, np.diff(np.append(self.piece_start, self.first_frame.size)))
+                   n_frames, video_end, frame_ns, frame_offset, ff + frame_offset[episode_of_piece],
+                   video_offset, v0 + video_offset[episode_of_piece])
 
     def capture_of_frame(self, ep: np.ndarray, frame: np.ndarray) -> np.ndarray:
         """Capture time (ns) of frame numbers (already clamped to the episode's frames)."""
-        offset = np.concatenate([[0], np.cumsum(self.n_frames)[:-1]])
-        gkey = self.first_frame + self._per_piece(offset)
-        i = self._last_le(gkey, frame + offset[ep])
+        i = np.searchsorted(self.frame_key, frame + self.frame_offset[ep], side="right") - 1
         return self.capture0[i] + np.rint((frame - self.first_frame[i]) * self.capture_step[i]).astype(np.int64)
 
     def frame_at(self, ep: np.ndarray, video_ns: np.ndarray, slack_ns: int = 2 * TOLERANCE_NS) -> np.ndarray:
         """The frame shown at each video time (the last frame whose time is <= t), times clamped."""
-        offset = np.concatenate([[0], np.cumsum(self.video_end_ns + 1)[:-1]])
-        gkey = self.video0 + self._per_piece(offset)
         t = np.clip(video_ns + slack_ns, 0, self.video_end_ns[ep])
-        i = self._last_le(gkey, t + offset[ep])
+        i = np.searchsorted(self.video_key, t + self.video_offset[ep], side="right") - 1
         step = self.video_step[i]
         k = np.where(step > 0, np.floor((t - self.video0[i]) / np.where(step > 0, step, 1.0)), 0).astype(np.int64)
         return np.minimum(self.first_frame[i] + k, self.first_frame[i] + self.piece_frames[i] - 1)

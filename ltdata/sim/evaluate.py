@@ -140,15 +140,17 @@ def make_policy(spec: str, env: LanguageTableEnv | None, seed: int, device: str 
 
 
 def check_policy(policy: Policy, env: LanguageTableEnv) -> None:
-    """Refuse a policy the environment cannot serve: other rate, image size or observation names."""
+    """Refuse a policy the environment cannot serve: other rate, unknown observation names, no image size.
+
+    A policy trained at another image size gets the same camera rendered natively at its size."""
     check_rate(policy, env.control_rate_hz)
     known = set(env.observation_space.spaces)
     missing = [k for k in policy.observation_keys if k not in known]
     if missing:
         raise LtdataError(f"policy reads observation(s) {', '.join(missing)}; the simulator has {', '.join(sorted(known))}")
-    if SIM_RGB in policy.observation_keys and tuple(policy.image_size) != (C.IMAGE_HEIGHT, C.IMAGE_WIDTH):
-        raise LtdataError(f"policy expects {tuple(policy.image_size)} images; the simulator renders "
-                          f"{(C.IMAGE_HEIGHT, C.IMAGE_WIDTH)}")
+    size = tuple(policy.image_size)
+    if SIM_RGB in policy.observation_keys and (len(size) != 2 or min(size) < 8):
+        raise LtdataError(f"policy declares an image size of {size}; expected (height, width)")
 
 
 # One environment (and checkpoint policy) per worker process, reused across its episodes.
@@ -191,8 +193,11 @@ def run_episode(job: EpisodeJob) -> EpisodeResult:
     frames = [env.render()] if record else []
     path, success, steps = 0.0, False, 0
     target = start.target_xy
+    native = tuple(policy.image_size) == (C.IMAGE_HEIGHT, C.IMAGE_WIDTH)
     for steps in range(1, cfg.max_steps + 1):
         view = {k: obs[k] for k in policy.observation_keys}
+        if SIM_RGB in view and not native:
+            view[SIM_RGB] = env.render_rgb(tuple(policy.image_size))
         obs, _, success, _, _ = env.step(policy.act(view))
         new_target = env.state().target_xy
         path += float(np.hypot(*(new_target - target)))

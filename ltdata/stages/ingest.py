@@ -25,6 +25,7 @@ from .. import schema
 from ..config import Pipeline
 from ..errors import LtdataError, RejectError
 from ..executor import Executor, LocalExecutor
+from ..labels.timeline import write_episode_timeline
 from ..schema import NS_PER_S, Reason, Reject
 from ..sources.raw import HARDWARE_TIME, RECEIVE_TIME, CameraSpec, RawEpisode, discover_episodes, read_manifest
 from ..sources.robot_log import RobotLog, load_robot_log
@@ -180,23 +181,36 @@ class LatencyChoice:
         return {"latency_s": self.latency_s, "method": self.method, "stderr_s": self.stderr_s, "estimate_s": self.estimate_s}
 
 
+def _weighted_median(values: list[float], weights: list[float]) -> float:
+    order = np.argsort(values)
+    v, w = np.asarray(values)[order], np.asarray(weights)[order]
+    return float(v[np.searchsorted(np.cumsum(w), 0.5 * w.sum())])
+
+
 def choose_latencies(estimates: list[dict[str, Any]], default_s: float) -> dict[str, dict[str, LatencyChoice]]:
-    """Per episode and camera: its own confident estimate, else the robot/camera aggregate, else the default."""
-    pools: dict[tuple[str, str], list[float]] = {}
+    """Per episode and camera: its own confident estimate, else the robot/camera aggregate, else the default.
+
+    The aggregate pools every estimate of that robot and camera that has a standard error (one
+    camera has one latency; single episodes too short to be confident still average out), as a
+    median weighted by 1/stderr^2.
+    """
+    pools: dict[tuple[str, str], tuple[list[float], list[float]]] = {}
     for est in estimates:
         for cam, e in est.get("cameras", {}).items():
-            if e["confident"]:
-                pools.setdefault((est["robot_id"], cam), []).append(e["latency_s"])
+            if e.get("stderr_s") and e["latency_s"] == e["latency_s"]:
+                vals, weights = pools.setdefault((est["robot_id"], cam), ([], []))
+                vals.append(e["latency_s"])
+                weights.append(1.0 / max(e["stderr_s"], 1e-4) ** 2)
     choice: dict[str, dict[str, LatencyChoice]] = {}
     for est in estimates:
         per_cam = {}
         for cam, e in est.get("cameras", {}).items():
-            pool = pools.get((est["robot_id"], cam), [])
+            pool = pools.get((est["robot_id"], cam))
             own = e["latency_s"] if e["latency_s"] == e["latency_s"] else None
             if e["confident"]:
                 per_cam[cam] = LatencyChoice(e["latency_s"], "estimated", e["stderr_s"], own)
-            elif pool:
-                per_cam[cam] = LatencyChoice(float(np.median(pool)), "aggregate", e["stderr_s"], own)
+            elif pool and len(pool[0]) >= 2:
+                per_cam[cam] = LatencyChoice(_weighted_median(*pool), "aggregate", e["stderr_s"], own)
             else:
                 per_cam[cam] = LatencyChoice(default_s, "fallback", e["stderr_s"], own)
         choice[est["episode_id"]] = per_cam
@@ -342,7 +356,10 @@ def _sync(task: SyncTask, raw: RawEpisode, fp: str) -> dict[str, Any]:
         atomic_write_parquet(tmp / "steps.parquet", _steps_table(raw.episode_id, aligned))
         for cam in ep.cameras:
             lat_ns = int(round(latencies[cam.spec.name].latency_s * NS_PER_S))
-            atomic_write_parquet(tmp / f"frames.{cam.spec.name}.parquet", _frame_table(cam, lat_ns))
+            frames = _frame_table(cam, lat_ns)
+            atomic_write_parquet(tmp / f"frames.{cam.spec.name}.parquet", frames)
+            if cam.spec.name == raw.primary_camera.name:  # relabel-join's timeline index, built here in the workers
+                write_episode_timeline(tmp, raw.episode_id, frames, fp)
         runs = _run_rows(raw.episode_id, aligned)
         meta = {
             "episode_id": raw.episode_id,

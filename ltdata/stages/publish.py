@@ -8,7 +8,8 @@ split and appending never moves an episode. Train episodes come first.
 
 Work: one task per store episode (run by the executor): read its steps, decode each camera
 once front to back (frames of overlapping segments are decoded once and shared), resize, and
-feed every output episode's sink (LeRobot: one encoded mp4 piece per episode and camera). The
+feed every output episode's sink (LeRobot: one encoded mp4 piece per episode and camera; RLDS: one
+serialized episode record, so the costly work runs in the workers for both). The
 parent consumes the results in plan order, so the output is the same for any ``--workers``.
 
 Files: everything happens in ``.<out>.partial/`` beside the output; finished store episodes
@@ -127,8 +128,9 @@ class EpisodeSink(Protocol):
 
     def add_frame(self, camera: str, rgb: np.ndarray) -> None: ...
 
-    def finish(self) -> dict[str, Any]:
-        """Close and return picklable artifacts (e.g. encoded piece paths) for the writer."""
+    def finish(self, episode: PublishedEpisode) -> dict[str, Any]:
+        """Close and return picklable artifacts (e.g. encoded piece paths) for the writer. `episode`
+        holds everything but the artifacts, for formats that serialize whole episodes in the worker."""
 
     def abort(self) -> None: ...
 
@@ -191,7 +193,7 @@ class _LeRobotSink:
             self.videos[camera] = lr.EpisodeVideo(path, self.job.fps, self.job.width, self.job.height, self.job.codec)
         self.videos[camera].add(rgb)
 
-    def finish(self) -> dict[str, Any]:
+    def finish(self, episode: PublishedEpisode) -> dict[str, Any]:
         for v in self.videos.values():
             v.close()
         return {"pieces": {cam: str(v.path) for cam, v in self.videos.items()}}
@@ -310,7 +312,7 @@ class SourceTask:
     episode_id: str
     episodes: tuple[PlannedEpisode, ...]
     job: Job
-    format: str
+    format: DatasetFormat  # bound to the pipeline (it travels to the workers)
     work_dir: Path
     fingerprint: str
 
@@ -378,7 +380,7 @@ def _publish_source(task: SourceTask) -> SourceResult:
             raise RejectError(STAGE, steps_file, "", Reason.MISSING_COLUMN, f"no frames of camera {cam!r}")
     vectors_all = {f.store: _vec(steps, f.store) for f in schema.VECTOR_FEATURES}
     vectors_all.update({f"extra.{c}": _vec(steps, f"extra.{c}") for c in job.extras})
-    sinks = [FORMATS[task.format].sink(job, task.work_dir, p.key) for p in task.episodes]
+    sinks = [task.format.sink(job, task.work_dir, p.key) for p in task.episodes]
     hists = [{cam: np.zeros((3, 256), np.int64) for cam in job.cameras} for _ in task.episodes]
     resize = Resize(job.width, job.height, job.interpolation)
     decoded = 0
@@ -405,7 +407,7 @@ def _publish_source(task: SourceTask) -> SourceResult:
         for s in sinks:
             s.abort()
         raise
-    out = []
+    out, rejects = [], []
     latency = {cam: meta["cameras"][cam]["latency"]["latency_s"] for cam in job.cameras}
     for p, sel, sink, hist in zip(task.episodes, rows, sinks, hists):
         side = {"key": p.key, "split": p.split, "source_episode_id": eid, "run": p.run,
@@ -415,9 +417,15 @@ def _publish_source(task: SourceTask) -> SourceResult:
                 "capture_ns": json.dumps({cam: steps.column(schema.capture_col(cam)).to_numpy()[sel].tolist()
                                           for cam in job.cameras}, sort_keys=True),
                 "provenance": json.dumps(p.provenance, sort_keys=True)}
-        out.append(PublishedEpisode(p, int(sel.size), {k: v[sel] for k, v in vectors_all.items()}, hist,
-                                    sink.finish(), side))
-    return SourceResult(eid, out, [], task.fingerprint, frames_decoded=decoded)
+        ep = PublishedEpisode(p, int(sel.size), {k: v[sel] for k, v in vectors_all.items()}, hist, {}, side)
+        try:
+            ep.artifacts = sink.finish(ep)
+        except RejectError as exc:  # this output episode only (e.g. its instruction does not fit the format)
+            r = exc.reject
+            rejects.append(Reject(STAGE, steps_file, f"{p.key} ({r.record})" if r.record else p.key, r.reason, r.message))
+            continue
+        out.append(ep)
+    return SourceResult(eid, out, rejects, task.fingerprint, frames_decoded=decoded)
 
 
 # ---------------------------------------------------------------------------- the stage
@@ -484,7 +492,8 @@ def publish(
         raise LtdataError(f"unknown format {fmt!r}; available: {', '.join(sorted(FORMATS))}")
     format_ = FORMATS[fmt]
     if hasattr(format_, "bind"):  # formats configured by their own pipeline section (rlds)
-        format_ = format_.bind(pipeline)
+        format_ = format_.bind(pipeline, store)
+    settings = {"format_settings": format_.settings()} if hasattr(format_, "settings") else {}
     cfg = pipeline.publish
     if not 0.0 <= cfg.validation_share < 1.0:
         raise LtdataError(f"publish.validation_share {cfg.validation_share} must be in [0, 1)")
@@ -507,7 +516,7 @@ def publish(
         if missing:
             raise LtdataError(f"{store.root}: episode {eid!r} lacks camera(s) {sorted(missing)} that others have")
     job_dict = asdict(job)
-    ds_fp = fingerprint({"job": job_dict, "publish": asdict(cfg), "format": fmt},
+    ds_fp = fingerprint({"job": job_dict, "publish": asdict(cfg), "format": fmt, **settings},
                         [f"{e}:{store_eps[e]['fingerprint']}" for e in sorted(store_eps)]
                         + [p.key for p in planned])
     info = {"ltdata_fingerprint": ds_fp, "format": fmt, "layout": cfg.layout, "store": str(store.root),
@@ -530,9 +539,9 @@ def publish(
     tasks = []
     for eid in sources:
         eps = tuple(by_source[eid])
-        fp = fingerprint({"job": job_dict, "format": fmt, "episodes": [asdict(p) for p in eps]},
+        fp = fingerprint({"job": job_dict, "format": fmt, "episodes": [asdict(p) for p in eps], **settings},
                          [store_eps[eid]["fingerprint"]])
-        tasks.append(SourceTask(store.root, eid, eps, job, fmt, partial / "pieces" / eid, fp))
+        tasks.append(SourceTask(store.root, eid, eps, job, format_, partial / "pieces" / eid, fp))
     results = _in_order(executor or LocalExecutor(1), tasks)
     stats = {"resumed": 0, "new": 0}
 

@@ -28,7 +28,7 @@ import pyarrow.parquet as pq
 from ..config import LabelsConfig
 from ..errors import LtdataError
 from ..labels.readers import LABEL_INPUT_SCHEMA, STAGE, read_label_file
-from ..labels.text import clean_array, cleaning_spec
+from ..labels.text import clean_encoded, cleaning_spec
 from ..labels.timeline import Timelines, load_index
 from ..schema import NS_PER_S, Reason, Reject
 from ..store import SEGMENT_SCHEMA, SEGMENTS_FILE, SEGMENTS_META_FILE, Store, atomic_write_json, atomic_write_parquet, fingerprint, hash_file
@@ -39,6 +39,18 @@ META_VERSION = 1
 
 # One row per accepted label piece (a label split at a gap gives one piece per run).
 LABEL_SCHEMA = pa.schema([f for f in SEGMENT_SCHEMA if f.name not in ("segment_id", "count")])
+
+
+def _encoded(schema: pa.Schema, plain: tuple[str, ...] = ()) -> pa.Schema:
+    """The schema with its string columns dictionary-encoded (cheap to take, sort and write)."""
+    return pa.schema([pa.field(f.name, pa.dictionary(pa.int32(), f.type)) if f.type == pa.string() and f.name not in plain else f
+                      for f in schema])
+
+
+# In memory, label pieces and segments keep their strings dictionary-encoded; the files are written
+# without the Arrow schema so they read back as SEGMENT_SCHEMA / LABEL_SCHEMA (plain strings).
+LABEL_ENCODED = _encoded(LABEL_SCHEMA)
+SEGMENT_ENCODED = _encoded(SEGMENT_SCHEMA, plain=("segment_id",))
 
 
 @dataclass
@@ -106,7 +118,7 @@ class Runs:
 
 @dataclass
 class Mapped:
-    pieces: pa.Table  # LABEL_SCHEMA
+    pieces: pa.Table  # LABEL_ENCODED
     rejects: list[Reject]
     split: int
 
@@ -144,6 +156,21 @@ def _record(row: int, label_id: str | None) -> str:
     return f"row {row}" + (f" ({label_id})" if label_id else "")
 
 
+def _capture_range(timelines: Timelines, e: np.ndarray, is_frame: np.ndarray, f0: np.ndarray, f1: np.ndarray,
+                   s_ns: np.ndarray, e_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Capture times of each label's first and last frame (frames given, or the frames shown at
+    the video times), looked up in episode order: the searches then walk the index in order."""
+    o = np.argsort(e, kind="stable")
+    eo, fr = e[o], is_frame[o]
+    out = []
+    for frame, t in ((f0, s_ns), (f1, e_ns)):
+        shown = np.where(fr, frame[o], timelines.frame_at(eo, t[o]))
+        c = np.empty_like(t)
+        c[o] = timelines.capture_of_frame(eo, shown)
+        out.append(c)
+    return out[0], out[1]
+
+
 def map_labels(labels: pa.Table, episode_ids: list[str], timelines: Timelines, runs: Runs, config: LabelsConfig) -> Mapped:
     """Map a batch of raw labels to step ranges; every label is accepted (maybe split) or rejected."""
     n = labels.num_rows
@@ -155,11 +182,11 @@ def map_labels(labels: pa.Table, episode_ids: list[str], timelines: Timelines, r
     unit = labels.column("unit")
     is_frame = pc.fill_null(pc.equal(unit, "frame"), False).to_numpy(zero_copy_only=False)
     no_unit = pc.is_null(unit).to_numpy(zero_copy_only=False)
-    text = clean_array(labels.column("instruction_raw"), nfkc=config.nfkc, lowercase=config.lowercase)
-    empty = pc.fill_null(pc.equal(pc.utf8_length(text), 0), True).to_numpy(zero_copy_only=False)
-    eids = labels.column("episode_id").to_numpy(zero_copy_only=False)
+    raw_text, text = clean_encoded(labels.column("instruction_raw"), nfkc=config.nfkc, lowercase=config.lowercase)
+    text_len = np.append(pc.utf8_length(text.dictionary).to_numpy(), 0)
+    empty = text_len[text.indices.fill_null(-1).to_numpy()] == 0  # null text: -1 -> the appended 0
     v = _Verdicts(n)
-    v.mark(code < 0, Reason.UNKNOWN_EPISODE, lambda i: f"episode {eids[i]!r} is not in the store")
+    v.mark(code < 0, Reason.UNKNOWN_EPISODE, lambda i: f"episode {labels.column('episode_id')[i].as_py()!r} is not in the store")
     v.mark(no_unit, Reason.BAD_TIME_UNIT, lambda i: "unit is not one of s|frame")
     with np.errstate(invalid="ignore"):
         v.mark(~np.isfinite(start) | ~np.isfinite(end) | ~(end > start), Reason.BAD_RANGE,
@@ -180,10 +207,7 @@ def map_labels(labels: pa.Table, episode_ids: list[str], timelines: Timelines, r
                        np.maximum(0, e_ns - (timelines.video_end_ns[e] + frame_ns)))
     v.mark((over_lo > tol_ns) | (over_hi > tol_ns), Reason.OUTSIDE_EPISODE,
            lambda i: f"{max(over_lo[i], over_hi[i]) / 1e9:.3f} s outside the video (tolerance {config.clip_tolerance_s:g} s)")
-    frame0 = np.where(is_frame, np.clip(f0, 0, last_frame), timelines.frame_at(e, s_ns))
-    frame1 = np.where(is_frame, np.clip(f1, 0, last_frame), timelines.frame_at(e, e_ns))
-    cs = timelines.capture_of_frame(e, frame0)
-    ce = timelines.capture_of_frame(e, frame1)
+    cs, ce = _capture_range(timelines, e, is_frame, np.clip(f0, 0, last_frame), np.clip(f1, 0, last_frame), s_ns, e_ns)
     lo, hi = runs.synced_range()
     out_lo, out_hi = lo[e] - cs, ce - hi[e]
     v.mark((out_lo > tol_ns) | (out_hi > tol_ns) | (ce <= lo[e]) | (cs >= hi[e]), Reason.OUTSIDE_EPISODE,
@@ -224,23 +248,28 @@ def map_labels(labels: pa.Table, episode_ids: list[str], timelines: Timelines, r
                                   _record(labels.column("source_row")[i].as_py(), labels.column("label_id")[i].as_py()) + f" run {int(runs.run[ri[j]])}",
                                   Reason.TOO_SHORT.value, f"part after a gap has {int(k1[j] - k0[j] + 1)} step(s) < min_steps {config.min_steps}"))
     split = int(np.count_nonzero(v.ok & (n_pieces > 1)))
-    take = pa.array(li[accepted])
+    rows = li[accepted]
+    take = pa.array(rows)
+
+    def encoded(name: str) -> pa.DictionaryArray:
+        return labels.column(name).combine_chunks().dictionary_encode().take(take)
+
     cols = {
-        "episode_id": labels.column("episode_id").take(take),
+        "episode_id": pa.DictionaryArray.from_arrays(pa.array(code[rows].astype(np.int32)), ids),
         "run": pa.array(runs.run[ri[accepted]].astype(np.int64)),
         "first_step": pa.array(k0[accepted].astype(np.int64)),
         "last_step": pa.array(k1[accepted].astype(np.int64)),
         "n_steps": pa.array((k1 - k0 + 1)[accepted].astype(np.int64)),
         "start_ns": pa.array(r_start[accepted] + k0[accepted] * period),
         "end_ns": pa.array(r_start[accepted] + k1[accepted] * period),
-        "instruction_raw": labels.column("instruction_raw").take(take),
+        "instruction_raw": raw_text.take(take),
         "instruction": text.take(take),
-        "annotator": labels.column("annotator").take(take),
-        "label_id": labels.column("label_id").take(take),
-        "source_file": labels.column("source_file").take(take),
-        "source_row": labels.column("source_row").take(take),
+        "annotator": encoded("annotator"),
+        "label_id": encoded("label_id"),
+        "source_file": encoded("source_file"),
+        "source_row": pa.array(labels.column("source_row").to_numpy()[rows]),
     }
-    return Mapped(pa.table(cols, schema=LABEL_SCHEMA), rejects, split)
+    return Mapped(pa.table(cols, schema=LABEL_ENCODED), rejects, split)
 
 
 # ---------------------------------------------------------------------------- merging
@@ -266,36 +295,115 @@ def _text_hashes(instructions: pa.Array) -> pa.Array:
     return pc.utf8_lpad(pc.cast(pa.array(short), pa.string()), 13, "0")
 
 
-def _hashes_of_distinct(values: pa.Array) -> pa.Array:
-    enc = values.dictionary_encode()
-    return pc.take(_text_hashes(enc.dictionary), enc.indices)
+def _codes(values: pa.Array | pa.ChunkedArray) -> tuple[np.ndarray, pa.DictionaryArray]:
+    """Each value's rank among the distinct values in Arrow's (byte) sort order, and the values as
+    one dictionary array (a dictionary that repeats a value still gives both rows one rank)."""
+    arr = values.combine_chunks() if isinstance(values, pa.ChunkedArray) else values
+    enc = arr if pa.types.is_dictionary(arr.type) else arr.dictionary_encode()
+    distinct = enc.dictionary.dictionary_encode()
+    rank = np.empty(len(distinct.dictionary), np.int64)
+    rank[pc.sort_indices(distinct.dictionary).to_numpy()] = np.arange(len(distinct.dictionary))
+    return rank[distinct.indices.to_numpy()][enc.indices.to_numpy()], enc
 
 
-def merge_segments(pieces: pa.Table) -> pa.Table:
+def _packed(keys: list[np.ndarray]) -> list[np.ndarray]:
+    """Non-negative integer keys packed into as few int64 keys as fit, same lexicographic order."""
+    out: list[np.ndarray] = []
+    used = 63
+    for k in keys:
+        bits = max(int(k.max(initial=0)).bit_length(), 1)
+        if used + bits > 63:
+            out.append(k.astype(np.int64))
+            used = bits
+        else:
+            out[-1] = (out[-1] << bits) | k
+            used += bits
+    return out
+
+
+def _lexsort(keys: list[np.ndarray]) -> np.ndarray:
+    """Stable order by keys, the first most significant (np.lexsort wants them the other way)."""
+    return np.lexsort(tuple(reversed(keys))) if len(keys) > 1 else np.argsort(keys[0], kind="stable")
+
+
+def _piece_order(pieces: pa.Table) -> list[np.ndarray]:
+    """The (source file, source row, run) order key of label pieces, packed."""
+    src, _ = _codes(pieces.column("source_file"))
+    return _packed([src, pieces.column("source_row").to_numpy(), pieces.column("run").to_numpy()])
+
+
+def sort_pieces(pieces: pa.Table) -> pa.Table:
+    """Pieces in (source file, source row, run) order (a no-op when they already are)."""
+    keys = _piece_order(pieces)
+    if len(keys) == 1 and np.all(keys[0][1:] >= keys[0][:-1]):
+        return pieces
+    return pieces.take(pa.array(_lexsort(keys)))
+
+
+def merge_encoded(pieces: pa.Table) -> pa.Table:
     """Exact duplicates (episode, run, step range, cleaned text) -> one row with their count.
 
     The kept row is the first in (source file, source row) order, so the result does not depend
-    on the order files were joined in.
+    on the order files were joined in. Rows come out sorted by episode, run, steps and text. All
+    keys are integer codes (string columns ranked once per distinct value), sorted by numpy; the
+    result (SEGMENT_ENCODED) keeps the strings dictionary-encoded, so no string is copied.
     """
     if pieces.num_rows == 0:
-        return SEGMENT_SCHEMA.empty_table()
-    pieces = pieces.sort_by([("source_file", "ascending"), ("source_row", "ascending"), ("run", "ascending")])
-    keys = ["episode_id", "run", "first_step", "last_step", "instruction"]
-    order = pieces.append_column("_order", pa.array(np.arange(pieces.num_rows, dtype=np.int64)))
-    groups = order.select(keys + ["_order"]).group_by(keys, use_threads=False).aggregate([("_order", "min"), ("_order", "count")])
-    first = groups.column("_order_min").combine_chunks()
-    out = pieces.take(first)
+        return SEGMENT_ENCODED.empty_table()
+    pieces = pieces.combine_chunks()  # one chunk per column, dictionaries unified
+    episode, episode_enc = _codes(pieces.column("episode_id"))
+    text, text_enc = _codes(pieces.column("instruction"))
+    group = _packed([episode, *(pieces.column(c).to_numpy() for c in ("run", "first_step", "last_step")), text])
+    order = _lexsort(group + _piece_order(pieces))
+    change = np.zeros(order.size, bool)
+    change[0] = True
+    for k in group:
+        sk = k[order]
+        change[1:] |= sk[1:] != sk[:-1]
+    starts = np.flatnonzero(change)
+    kept = pa.array(order[starts])
+    out = pieces.take(kept)
+    hashes = pc.take(_text_hashes(text_enc.dictionary), text_enc.indices.take(kept))
+    episode_ids = pc.take(episode_enc.dictionary, episode_enc.indices.take(kept))
     seg_id = pc.binary_join_element_wise(
-        out.column("episode_id"), pc.cast(out.column("run"), pa.string()),
+        episode_ids, pc.cast(out.column("run"), pa.string()),
         pc.binary_join_element_wise(pc.cast(out.column("first_step"), pa.string()), pc.cast(out.column("last_step"), pa.string()), "-"),
-        _hashes_of_distinct(out.column("instruction").combine_chunks()), "/")
-    out = out.append_column("segment_id", seg_id).append_column("count", groups.column("_order_count").cast(pa.int64()))
-    out = out.select(SEGMENT_SCHEMA.names).cast(SEGMENT_SCHEMA)
-    return out.sort_by([("episode_id", "ascending"), ("run", "ascending"), ("first_step", "ascending"),
-                        ("last_step", "ascending"), ("instruction", "ascending")])
+        hashes, "/")
+    out = out.append_column("segment_id", seg_id).append_column("count", pa.array(np.diff(np.append(starts, order.size))))
+    return out.select(SEGMENT_ENCODED.names).cast(SEGMENT_ENCODED)
+
+
+def merge_segments(pieces: pa.Table) -> pa.Table:
+    """``merge_encoded`` as a plain SEGMENT_SCHEMA table (strings materialized)."""
+    return merge_encoded(pieces).cast(SEGMENT_SCHEMA)
+
+
+def write_table(path: Path, table: pa.Table) -> None:
+    """Atomic Parquet write, cheap for these tables: dictionary pages straight from the encoded
+    columns, no compression, statistics only on the integer columns, no Arrow schema (so the
+    file reads back with plain string columns)."""
+    encoded = [f.name for f in table.schema if pa.types.is_dictionary(f.type)]
+    numeric = [f.name for f in table.schema if pa.types.is_integer(f.type)]
+    atomic_write_parquet(path, table, compression="none", use_dictionary=encoded, write_statistics=numeric, store_schema=False)
 
 
 # ---------------------------------------------------------------------------- the stage
+
+
+def _read_pieces(path: Path, files: dict[str, Any]) -> pa.Table | None:
+    """The accepted pieces kept from earlier runs of these files (LABEL_ENCODED), None if unusable."""
+    if not path.exists():
+        return None
+    strings = [f.name for f in LABEL_SCHEMA if f.type == pa.string()]
+    try:
+        table = pq.read_table(path, read_dictionary=strings, use_threads=False).combine_chunks()
+    except (pa.ArrowInvalid, OSError):
+        return None
+    if not table.schema.equals(LABEL_ENCODED):
+        return None
+    src = table.column("source_file").chunk(0) if table.num_rows else pa.DictionaryArray.from_arrays(pa.array([], pa.int32()), pa.array([], pa.string()))
+    wanted = pc.is_in(src.dictionary, pa.array(list(files), pa.string())).to_numpy(zero_copy_only=False)
+    return table.filter(pa.array(wanted[src.indices.to_numpy()]))
 
 
 def read_meta(store: Store) -> dict[str, Any]:
@@ -304,8 +412,10 @@ def read_meta(store: Store) -> dict[str, Any]:
 
 
 def _options_fingerprint(store: Store, episodes: pa.Table, config: LabelsConfig) -> str:
-    eps = episodes.select(["episode_id", "fingerprint"]).sort_by("episode_id")
-    ep_hash = hashlib.sha256("\n".join(f"{a}:{b}" for a, b in zip(eps.column(0).to_pylist(), eps.column(1).to_pylist())).encode())
+    eps = episodes.select(["episode_id", "fingerprint"]).sort_by("episode_id").combine_chunks()
+    lines = pc.binary_join_element_wise(eps.column(0), eps.column(1), ":").combine_chunks()
+    joined = pc.binary_join(pa.ListArray.from_arrays(pa.array([0, len(lines)], pa.int32()), lines), "\n")[0].as_py()
+    ep_hash = hashlib.sha256((joined or "").encode())  # "\n".join(f"{episode}:{fingerprint}")
     return fingerprint({"labels": dataclasses.asdict(config), "control_rate_hz": store.control_rate_hz, "meta": META_VERSION},
                        [ep_hash.hexdigest()])
 
@@ -337,7 +447,7 @@ def relabel_join(
         for f in previous:
             wanted.setdefault(f, None)
     hashes = {f: (hash_file(Path(f)) if Path(f).is_file() else "missing") for f in wanted}
-    todo = [f for f in wanted if not (same_options and previous.get(f, {}).get("hash") == hashes[f])]
+    todo = sorted(f for f in wanted if not (same_options and previous.get(f, {}).get("hash") == hashes[f]))
     kept_files = {f: previous[f] for f in previous if f not in todo and same_options}
 
     if not todo and same_options and (store.root / SEGMENTS_FILE).exists():  # nothing new: leave the store as it is
@@ -345,6 +455,12 @@ def relabel_join(
         n = pq.read_metadata(store.root / SEGMENTS_FILE).num_rows
         pieces_n = pq.read_metadata(store.root / LABELS_FILE).num_rows if (store.root / LABELS_FILE).exists() else n
         return RelabelReport(store.root, len(previous), len(wanted), 0, 0, n, pieces_n - n, 0, 0, kept_rejects)
+
+    kept_pieces = _read_pieces(store.root / LABELS_FILE, kept_files) if kept_files else LABEL_ENCODED.empty_table()
+    if kept_pieces is None:  # no usable earlier pieces (older layout, lost file): join those files again
+        todo, kept_files, kept_pieces = sorted(set(todo) | set(kept_files)), {}, LABEL_ENCODED.empty_table()
+        wanted.update({f: None for f in todo})
+        hashes.update({f: (hash_file(Path(f)) if Path(f).is_file() else "missing") for f in todo if f not in hashes})
 
     files, rejects = [], []
     for f in todo:
@@ -367,18 +483,12 @@ def relabel_join(
         new_pieces, split = mapped.pieces, mapped.split
         rejects.extend(mapped.rejects)
     else:
-        new_pieces = LABEL_SCHEMA.empty_table()
+        new_pieces = LABEL_ENCODED.empty_table()
     if strict and rejects:
         raise LtdataError(f"--strict: {rejects[0]}" + (f" (and {len(rejects) - 1} more)" if len(rejects) > 1 else ""))
 
-    old = store.root / LABELS_FILE
-    parts = [new_pieces]
-    if kept_files and old.exists():
-        prev = pq.read_table(old)
-        if prev.schema.equals(LABEL_SCHEMA):
-            parts.insert(0, prev.filter(pc.is_in(prev.column("source_file"), pa.array(list(kept_files), pa.string()))))
-    all_pieces = pa.concat_tables(parts).sort_by([("source_file", "ascending"), ("source_row", "ascending"), ("run", "ascending")])
-    segments = merge_segments(all_pieces)
+    all_pieces = sort_pieces(pa.concat_tables([kept_pieces, new_pieces]).combine_chunks())
+    segments = merge_encoded(all_pieces)
     old_rejects = [r for r in store.rejects(STAGE) if r.file in kept_files]
     all_rejects = old_rejects + rejects
 
@@ -386,14 +496,14 @@ def relabel_join(
     by_file_rejects: dict[str, int] = {}
     for r in rejects:
         by_file_rejects[r.file] = by_file_rejects.get(r.file, 0) + 1
-    counts = pc.value_counts(new_pieces.column("source_file").combine_chunks()) if new_pieces.num_rows else pa.array([])
-    accepted_per_file = {c["values"].as_py(): c["counts"].as_py() for c in counts}
+    per_file = new_pieces.column("source_file").combine_chunks()
+    accepted_per_file = dict(zip(per_file.dictionary.to_pylist(), np.bincount(per_file.indices.to_numpy(), minlength=len(per_file.dictionary)).tolist()))
     for lf in files:
         f = str(lf.path)
         files_meta[f] = {"hash": hashes.get(f, "missing"), "labels": lf.labels.num_rows,
                          "accepted_pieces": int(accepted_per_file.get(f, 0)), "rejects": by_file_rejects.get(f, 0)}
-    atomic_write_parquet(old, all_pieces)
-    atomic_write_parquet(store.root / SEGMENTS_FILE, segments)
+    write_table(store.root / LABELS_FILE, all_pieces)
+    write_table(store.root / SEGMENTS_FILE, segments)
     store.write_rejects(STAGE, all_rejects)
     atomic_write_json(store.root / META_FILE, {
         "version": META_VERSION,

@@ -67,7 +67,7 @@ def effector_speed(t_ns: np.ndarray, xy: np.ndarray, smooth_s: float) -> tuple[n
     dt = np.diff(t_ns).astype(np.float64) / 1e9
     speed = np.linalg.norm(np.diff(xy, axis=0), axis=1) / dt
     mid = t_ns[:-1] + np.diff(t_ns) // 2
-    width = max(1, int(round(smooth_s / np.median(dt))))
+    width = max(1, int(round(smooth_s / np.median(dt)))) | 1  # odd: an even box shifts the signal by half a sample
     if width > 1:
         speed = np.convolve(speed, np.ones(width) / width, mode="same")
     return mid, speed
@@ -100,6 +100,7 @@ def _best_lag(m_t, energy, s_t, speed, lo_ns: int, hi_ns: int) -> tuple[float, n
 
 
 def smooth(x: np.ndarray, width: int) -> np.ndarray:
+    """Centred box filter (`width` must be odd, or the result shifts by half a sample)."""
     return np.convolve(x, np.ones(width) / width, mode="same") if width > 1 and x.size > width else x
 
 

@@ -1,0 +1,120 @@
+"""`ltdata collect`: record collect episodes, simulated (`--sim`) or on real robots (`--robot`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ltdata.errors import LtdataError
+
+from .common import console, out, progress_bar, user_errors
+
+SIM_ONLY = ("minutes", "episode_minutes", "size", "latency", "jitter", "drop_rate", "labels", "noisy_share", "block_set",
+            "workers", "as_json")
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise LtdataError(f"--size {text!r}: write WIDTHxHEIGHT, e.g. 320x180 or 640x360") from None
+    return w, h
+
+
+def collect_sim(out_dir: Path, cfg, workers: int, as_json: bool) -> dict:
+    """Run the simulated collection with a progress bar; print and return its summary."""
+    from ltdata.executor import LocalExecutor
+    from ltdata.sim.collect import LABELS_DIR, RAW_DIR, CollectTruth, collect, success_agreement
+
+    plan = cfg.validate().episode_plan()
+    with progress_bar() as bar:
+        task = bar.add_task("collecting simulated play", total=len(plan), extra="")
+        done = [0.0]
+
+        def on_episode(result) -> None:
+            done[0] += result.sim_s / 60
+            bar.update(task, advance=1, extra=f"{done[0]:.2f} sim min")
+
+        report = collect(out_dir, cfg, executor=LocalExecutor(workers), progress=on_episode)
+    summary = report.summary()
+    agree = total = 0
+    for ep in report.episodes:
+        a, n = success_agreement(CollectTruth.load(report.out / RAW_DIR / ep.episode_id))
+        agree, total = agree + a, total + n
+    summary["success_flag_agreement"] = round(agree / total, 4) if total else None
+    if as_json:
+        out.print_json(json.dumps(summary))
+        return summary
+    wall = sum(e.wall_s for e in report.episodes if not e.resumed)
+    console.print(
+        f"[green]collected[/] {summary['episodes']} episode(s), {summary['sim_minutes']:g} sim min "
+        f"(resumed {summary['resumed']}, {wall:.1f} s wall, {100 * summary['render_share']:.0f} % rendering): "
+        f"{summary['behaviours']} behaviours {summary['outcomes']}, {summary['labels']} labels -> {report.out}",
+        highlight=False)
+    if total:
+        console.print(f"success flags agree with the family rules on the stored states: {agree}/{total}", highlight=False)
+    console.print(f"next: ltdata ingest {report.out / RAW_DIR} --out STORE --pipeline language_table_sim --camera-latency auto\n"
+                  f"      ltdata relabel-join STORE {report.out / LABELS_DIR}/*.csv", highlight=False)
+    return summary
+
+
+def _collect_robot(ctx: typer.Context, robot: list[str], out_dir: Path) -> None:
+    """Hand over to the robot recorder (cli/run.py) with the flags it owns."""
+    from typer.main import get_command
+
+    from .run import collect_robot_command
+
+    defaults = {p.name: p.default for p in ctx.command.params}
+    given = [f"--{name.replace('_', '-')}" for name in SIM_ONLY if ctx.params[name] != defaults[name]]
+    if given:
+        raise LtdataError(f"{', '.join(given)} only apply to --sim collections")
+    sub = typer.Typer(add_completion=False)
+    sub.command()(collect_robot_command)
+    args = [a for r in robot for a in ("--robot", r)] + ["--out", str(out_dir), *ctx.args]
+    if ctx.params["seed"] != defaults["seed"]:
+        args += ["--seed", str(ctx.params["seed"])]
+    get_command(sub).main(args=args, prog_name="ltdata collect --robot")
+
+
+@user_errors
+def collect_command(
+    ctx: typer.Context,
+    sim: bool = typer.Option(False, "--sim", help="Collect simulated play (scripted operator, ground truth kept)."),
+    robot: list[str] = typer.Option([], "--robot", help="Record on real robots instead: [NAME=]xarm:IP (repeat); "
+                                    "the recorder's own flags (--camera, --teleop, ...) follow."),
+    out_dir: Path = typer.Option(..., "--out", "-o", help="Output folder: raw/ episodes and labels/ (sim)."),
+    minutes: float = typer.Option(1.0, help="Simulated minutes in total."),
+    episode_minutes: float = typer.Option(10.0, help="Longest episode (minutes); the total is split evenly."),
+    size: str = typer.Option("320x180", help="Camera size WIDTHxHEIGHT (640x360 is the real camera's)."),
+    latency: float = typer.Option(0.08, help="Camera latency (s) added to capture times."),
+    jitter: float = typer.Option(0.005, help="Std of the zero-mean receive-time jitter (s)."),
+    drop_rate: float = typer.Option(0.02, help="Share of camera frames never received."),
+    labels: int = typer.Option(24, help="Hindsight labels per episode (half short, half medium horizon)."),
+    noisy_share: float = typer.Option(0.1, help="Share of labels with a typo or stray punctuation."),
+    block_set: str = typer.Option("BLOCK_8", help="BLOCK_4 | BLOCK_8 | REAL_8 | RANDOM_<k>."),
+    seed: int = typer.Option(0, help="Everything (layouts, play, camera noise, labels) follows from it."),
+    workers: int = typer.Option(1, "--workers", "-j", help="Episodes simulated in parallel."),
+    as_json: Optional[bool] = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    """Record raw collect episodes: simulated play with hindsight labels (--sim) or teleoperation (--robot)."""
+    if sim == bool(robot):
+        raise LtdataError("choose one of --sim or --robot")
+    if robot:
+        _collect_robot(ctx, robot, out_dir)
+        return
+    if ctx.args:
+        raise LtdataError(f"unknown option(s) for --sim: {' '.join(ctx.args)}")
+    from ltdata.sim.collect import CollectConfig
+
+    w, h = _size(size)
+    cfg = CollectConfig(minutes=minutes, episode_minutes=episode_minutes, width=w, height=h, latency_s=latency,
+                        jitter_s=jitter, drop_rate=drop_rate, labels_per_episode=labels, noisy_share=noisy_share,
+                        block_set=block_set, seed=seed)
+    collect_sim(out_dir, cfg, workers, bool(as_json))
+
+
+# Unknown flags are the robot recorder's: collect them for it.
+COLLECT_CONTEXT = {"allow_extra_args": True, "ignore_unknown_options": True}
