@@ -121,6 +121,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="4 episodes x 20 s")
     ap.add_argument("--workdir", type=Path, default=Path("bench_out/ingest"))
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of demux vs plain ingest (medians)")
     args = ap.parse_args()
     n, dur = (4, 20.0) if args.quick else (20, 60.0)
     raw = corpus(args.workdir, n, dur)
@@ -132,12 +133,21 @@ def main() -> None:
 
     # warm the page cache and imports so neither side pays for them
     demux_all(videos[:1]), decode_all(videos[:1])
-    with timed(t, "demux"):
-        demux_all(videos)
-    for name, qa in (("plain", False), ("plain_qa", True)):
-        shutil.rmtree(args.workdir / f"store_{name}", ignore_errors=True)
-        with timed(t, name):
-            ingest(raw, args.workdir / f"store_{name}", base, qa_plots=qa)
+    ingest(raw, args.workdir / "store_warm", base, qa_plots=False)
+    # plain ingest vs demux: interleaved rounds, medians (the machine is shared and noisy)
+    rounds: dict[str, list[float]] = {"demux": [], "plain": []}
+    for _ in range(args.rounds):
+        with timed(t, "demux"):
+            demux_all(videos)
+        rounds["demux"].append(t["demux"])
+        shutil.rmtree(args.workdir / "store_plain", ignore_errors=True)
+        with timed(t, "plain"):
+            ingest(raw, args.workdir / "store_plain", base, qa_plots=False)
+        rounds["plain"].append(t["plain"])
+    t["demux"], t["plain"] = (float(np.median(v)) for v in rounds.values())
+    shutil.rmtree(args.workdir / "store_plain_qa", ignore_errors=True)
+    with timed(t, "plain_qa"):
+        ingest(raw, args.workdir / "store_plain_qa", base, qa_plots=True)
     with timed(t, "decode"):
         decode_all(videos)
     shutil.rmtree(args.workdir / "store_auto", ignore_errors=True)
@@ -161,8 +171,8 @@ def main() -> None:
     print_table(
         f"ingest: {n} episodes x {dur:g} s, 640x360 30 Hz H.264, one worker",
         [
-            ("PyAV demux only", f"{t['demux']:.2f}", "", ""),
-            ("ltdata ingest (latency given, no QA PNG)", f"{t['plain']:.2f}", f"{r_plain:.2f}x demux", "<= 2x"),
+            (f"PyAV demux only (median of {args.rounds})", f"{t['demux']:.2f}", "", ""),
+            (f"ltdata ingest (latency given, no QA PNG; median of {args.rounds})", f"{t['plain']:.2f}", f"{r_plain:.2f}x demux", "<= 2x"),
             ("ltdata ingest (latency given, QA PNG)", f"{t['plain_qa']:.2f}", f"{t['plain_qa'] / t['demux']:.2f}x demux", ""),
             ("PyAV decode loop", f"{t['decode']:.2f}", "", ""),
             ("ltdata ingest --camera-latency auto", f"{t['auto']:.2f}", f"{r_auto:.2f}x decode", "<= 1.5x"),

@@ -10,18 +10,10 @@ import typer
 
 from ltdata.errors import LtdataError
 
-from .common import console, out, progress_bar, user_errors
+from .common import console, out, parse_size, progress_bar, user_errors
 
 SIM_ONLY = ("minutes", "episode_minutes", "size", "latency", "jitter", "drop_rate", "labels", "noisy_share", "block_set",
             "workers", "as_json")
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise LtdataError(f"--size {text!r}: write WIDTHxHEIGHT, e.g. 320x180 or 640x360") from None
-    return w, h
 
 
 def collect_sim(out_dir: Path, cfg, workers: int, as_json: bool) -> dict:
@@ -109,7 +101,7 @@ def collect_command(
         raise LtdataError(f"unknown option(s) for --sim: {' '.join(ctx.args)}")
     from ltdata.sim.collect import CollectConfig
 
-    w, h = _size(size)
+    w, h = parse_size(size, "--size")
     cfg = CollectConfig(minutes=minutes, episode_minutes=episode_minutes, width=w, height=h, latency_s=latency,
                         jitter_s=jitter, drop_rate=drop_rate, labels_per_episode=labels, noisy_share=noisy_share,
                         block_set=block_set, seed=seed)

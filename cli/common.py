@@ -34,6 +34,17 @@ def user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+def parse_size(text: str, option: str) -> tuple[int, int]:
+    """WIDTHxHEIGHT (the video convention, e.g. 320x180) -> (width, height); the one size syntax of every command."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise LtdataError(f"{option} {text!r}: write WIDTHxHEIGHT, e.g. 320x180") from None
+    if w <= 0 or h <= 0:
+        raise LtdataError(f"{option} {text!r}: width and height must be positive")
+    return w, h
+
+
 def progress_bar() -> Progress:
     return Progress(
         TextColumn("[bold]{task.description}"),

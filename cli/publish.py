@@ -12,7 +12,7 @@ from ltdata.config import apply_overrides, load_pipeline, parse_set_option
 from ltdata.errors import LtdataError
 from ltdata.executor import LocalExecutor
 
-from .common import console, out, print_rejects, progress_bar, user_errors
+from .common import console, out, parse_size, print_rejects, progress_bar, user_errors
 
 
 def _pipeline_of(store: Path, pipeline: Optional[str]):
@@ -50,10 +50,7 @@ def publish_command(
 
     overrides = parse_set_option(set_)
     if image_size:
-        try:
-            w, h = (int(v) for v in image_size.lower().split("x"))
-        except ValueError:
-            raise LtdataError(f"--image-size {image_size!r}: expected WIDTHxHEIGHT, e.g. 320x180") from None
+        w, h = parse_size(image_size, "--image-size")
         overrides.update({"publish.image_width": w, "publish.image_height": h})
     overrides.update({"publish.layout": layout, "publish.codec": codec, "publish.crf": crf, "publish.g": gop,
                       "publish.preset": preset, "publish.validation_share": validation_share})

@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from .common import console, out, progress_bar, user_errors
+from .common import console, out, parse_size, progress_bar, user_errors
 
 
 @user_errors
@@ -18,7 +18,7 @@ def train_command(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="TOML training config (sections model, loader, text_encoder)."),
     steps: Optional[int] = typer.Option(None, help="Optimizer steps (a resumed run may extend it)."),
     batch_size: Optional[int] = typer.Option(None, help="Samples per loader batch."),
-    image_size: Optional[str] = typer.Option(None, help="HEIGHTxWIDTH the policy sees, e.g. 90x160."),
+    image_size: Optional[str] = typer.Option(None, help="WIDTHxHEIGHT the policy sees, e.g. 160x90."),
     text_encoder: Optional[str] = typer.Option(None, help="learned | minilm | clip:DIR (a local CLIP text model)."),
     workers: Optional[int] = typer.Option(None, "--workers", "-j", help="DataLoader worker processes."),
     device: Optional[str] = typer.Option(None, help="auto | cpu | cuda."),
@@ -36,7 +36,7 @@ def train_command(
     if batch_size is not None:
         cfg.batch_size = batch_size
     if image_size is not None:
-        cfg.model.image_height, cfg.model.image_width = _parse_size(image_size)
+        cfg.model.image_width, cfg.model.image_height = parse_size(image_size, "--image-size")
     if text_encoder is not None:
         cfg.text_encoder = TextEncoderSpec.parse(text_encoder)
     if workers is not None:
@@ -61,13 +61,3 @@ def train_command(
         console.print(f"[green]trained[/] {result.steps} steps: train loss {result.train_loss:.4f}, val loss {val}, "
                       f"{result.samples_per_s:.1f} samples/s; checkpoint {result.checkpoint}; curve "
                       f"{result.out / 'learning_curve.png'}", highlight=False)
-
-
-def _parse_size(text: str) -> tuple[int, int]:
-    from ltdata.errors import LtdataError
-
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise LtdataError(f"--image-size {text!r}: expected HEIGHTxWIDTH, e.g. 90x160") from None
-    return h, w

@@ -86,7 +86,7 @@ def run_demo(out: str | Path, *, minutes: float = 1.0, episode_minutes: float = 
 
     from .policy.train import TrainConfig, train
 
-    say(f"[7] ltdata train --image-size 90x160 --steps {train_steps} (a short CPU run: it shows the loop, not a good policy)")
+    say(f"[7] ltdata train --image-size 160x90 --steps {train_steps} (a short CPU run: it shows the loop, not a good policy)")
     tcfg = TrainConfig(steps=train_steps, batch_size=8, val_every=0, checkpoint_every=train_steps)
     tcfg.model.image_height, tcfg.model.image_width = 90, 160
     run = train(out / "lerobot", out / "train", tcfg)

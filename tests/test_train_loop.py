@@ -196,9 +196,12 @@ def test_cli_train_runs_and_reports(toy_dataset, tmp_path):  # noqa: F811
     conf.write_text("batch_size = 8\n[model]\nconv_channels = [8, 16, 16, 32]\nd_model = 32\nffn_dim = 32\n"
                     "head_width = 64\nhead_bottleneck = 32\n[loader]\nnum_workers = 0\n")
     res = CliRunner().invoke(app, ["train", "--dataset", str(toy_dataset), "--out", str(tmp_path / "run"),
-                                   "--config", str(conf), "--steps", "2", "--image-size", "45x80", "--json"])
+                                   "--config", str(conf), "--steps", "2", "--image-size", "80x45", "--json"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)
     assert summary["steps"] == 2 and Path(summary["checkpoint"]).is_dir()
+    from ltdata.policy.checkpoint import load_policy
+
+    assert tuple(load_policy(summary["checkpoint"]).image_size) == (45, 80)  # --image-size is WIDTHxHEIGHT
     res = CliRunner().invoke(app, ["train", "--dataset", str(tmp_path), "--out", str(tmp_path / "x")])
     assert res.exit_code == 2 and "not a LeRobot v3.0 dataset" in res.output

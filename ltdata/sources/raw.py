@@ -157,9 +157,10 @@ def discover_episodes(raw_dir: Path) -> tuple[list[Path], list[RejectError]]:
     if (raw_dir / MANIFEST).exists():
         return [raw_dir], []
     found = sorted({p.parent for p in raw_dir.rglob(MANIFEST)})
+    covered = set(found) | {parent for f in found for parent in f.parents}
     problems = []
     for child in sorted(p for p in raw_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
-        if not any(f == child or child in f.parents for f in found):
+        if child not in covered:
             problems.append(
                 RejectError("ingest", str(child), "", Reason.MISSING_FILE, "directory holds no manifest.json")
             )

@@ -52,6 +52,8 @@ from ..sync.clock import FrameClock, fit_frame_clock
 from ..sync.latency import LatencyEstimate, estimate_latency, motion_energy
 
 STAGE = "ingest"
+# Per-episode tables are small and read whole: dictionary pages and statistics only cost time.
+EPISODE_PARQUET = {"use_dictionary": False, "write_statistics": False}
 LOG_DIR = "ingest_log"  # one result file per raw episode directory (resume + merge)
 LATENCY_DIR = "latency"  # cached per-episode latency estimates
 log = logging.getLogger("ltdata.ingest")
@@ -353,11 +355,11 @@ def _sync(task: SyncTask, raw: RawEpisode, fp: str) -> dict[str, Any]:
     final_dir = store_root / "episodes" / raw.episode_id
     tmp = new_tmp_dir(final_dir.parent, raw.episode_id)
     try:
-        atomic_write_parquet(tmp / "steps.parquet", _steps_table(raw.episode_id, aligned))
+        atomic_write_parquet(tmp / "steps.parquet", _steps_table(raw.episode_id, aligned), **EPISODE_PARQUET)
         for cam in ep.cameras:
             lat_ns = int(round(latencies[cam.spec.name].latency_s * NS_PER_S))
             frames = _frame_table(cam, lat_ns)
-            atomic_write_parquet(tmp / f"frames.{cam.spec.name}.parquet", frames)
+            atomic_write_parquet(tmp / f"frames.{cam.spec.name}.parquet", frames, **EPISODE_PARQUET)
             if cam.spec.name == raw.primary_camera.name:  # relabel-join's timeline index, built here in the workers
                 write_episode_timeline(tmp, raw.episode_id, frames, fp)
         runs = _run_rows(raw.episode_id, aligned)
