@@ -42,7 +42,8 @@ def main() -> None:
         args.minutes, args.steps, args.episodes = 1.0, 30, 2
     ex = LocalExecutor(args.workers)
     w = args.workdir
-    collect(w / "sim", CollectConfig(minutes=args.minutes, episode_minutes=min(5.0, args.minutes), block_set="BLOCK_4",
+    # at least two collect episodes: the split is by collect episode (stable hash), so one could be all validation
+    collect(w / "sim", CollectConfig(minutes=args.minutes, episode_minutes=min(5.0, args.minutes / 2), block_set="BLOCK_4",
                                      seed=0), executor=ex)
     pipe = load_pipeline("language_table_sim")
     ingest(w / "sim" / RAW_DIR, w / "store", pipe, executor=ex, qa_plots=False)

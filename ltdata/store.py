@@ -61,8 +61,9 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+def atomic_write_json(path: Path, obj: Any, *, indent: int | None = 2) -> None:
+    """Readable by default; `indent=None` for hot per-episode files (only then json uses its C encoder)."""
+    atomic_write_bytes(path, (json.dumps(obj, indent=indent, sort_keys=True) + "\n").encode())
 
 
 def atomic_write_parquet(path: Path, table: pa.Table, **kwargs: Any) -> None:

@@ -112,8 +112,9 @@ def _frame_times(cam: CameraSpec, video: VideoInfo, unit: str, rate_hz: float) -
     return receive, hardware, unit
 
 
-def read_episode(episode_dir: Path, pipeline: Pipeline) -> EpisodeInput:
-    raw = read_manifest(episode_dir)
+def read_episode(episode_dir: Path, pipeline: Pipeline, raw: RawEpisode | None = None) -> EpisodeInput:
+    """Everything ingest reads of one raw episode (no pixels); `raw`: its manifest, if already read."""
+    raw = raw or read_manifest(episode_dir)
     robot = load_robot_log(raw.robot_log, pipeline.robot_log, raw.time_unit)
     cameras = []
     for spec in raw.cameras:
@@ -158,7 +159,7 @@ def latency_prepass(task: LatencyTask) -> dict[str, Any]:
         if cached.get("fingerprint") == fp:
             return cached
     try:
-        ep = read_episode(task.episode_dir, task.pipeline)
+        ep = read_episode(task.episode_dir, task.pipeline, raw)
         cams = {}
         curves = {}
         for cam in ep.cameras:
@@ -313,7 +314,7 @@ def sync_episode(task: SyncTask) -> dict[str, Any]:
 
 def _sync(task: SyncTask, raw: RawEpisode, fp: str) -> dict[str, Any]:
     pipeline = task.pipeline
-    ep = read_episode(task.episode_dir, pipeline)
+    ep = read_episode(task.episode_dir, pipeline, raw)
     rejects = list(ep.rejects)
     cam_period = 1e9 / pipeline.camera.rate_hz
     tol = int(pipeline.sync.frame_tolerance_s * NS_PER_S) if pipeline.sync.frame_tolerance_s > 0 else int(round(cam_period))
@@ -389,7 +390,7 @@ def _sync(task: SyncTask, raw: RawEpisode, fp: str) -> dict[str, Any]:
                        "dropped_steps": len(aligned.dropped)},
             "runs": runs,
         }
-        atomic_write_json(tmp / EPISODE_META, meta)
+        atomic_write_json(tmp / EPISODE_META, meta, indent=None)
         if task.qa_plots:
             from ..sync.qa import sync_qa_png
 
