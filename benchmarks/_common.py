@@ -25,5 +25,6 @@ def print_table(title: str, rows: list[tuple[Any, ...]], header: tuple[str, ...]
             print("  " + "  ".join("-" * w for w in widths))
 
 
-def summary_line(bench: str, **figures: Any) -> None:
-    print(json.dumps({"bench": bench, **figures}))
+def summary_line(bench: str, *, target: Any, met: bool, **figures: Any) -> None:
+    """The one JSON line every benchmark ends with: its figures, its target and whether it was met."""
+    print(json.dumps({"bench": bench, **figures, "target": target, "met": bool(met)}))

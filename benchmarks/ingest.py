@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import shutil
 import subprocess
 import sys
@@ -61,7 +60,8 @@ def replicate(raw: Path, times: int, out: Path) -> Path:
     return out
 
 
-def demux_all(videos: list[Path]) -> int:
+def read_all(videos: list[Path], decode: bool) -> int:
+    """PyAV alone over the videos: demux the packets, or decode every frame (threading AUTO)."""
     import av
 
     n = 0
@@ -69,20 +69,7 @@ def demux_all(videos: list[Path]) -> int:
         with av.open(str(v)) as c:
             s = c.streams.video[0]
             s.thread_type = "AUTO"
-            n += sum(1 for p in c.demux(s) if p.pts is not None)
-    return n
-
-
-def decode_all(videos: list[Path]) -> int:
-    import av
-
-    n = 0
-    for v in videos:
-        with av.open(str(v)) as c:
-            s = c.streams.video[0]
-            s.thread_type = "AUTO"
-            for _ in c.decode(s):
-                n += 1
+            n += sum(1 for _ in c.decode(s)) if decode else sum(1 for p in c.demux(s) if p.pts is not None)
     return n
 
 
@@ -132,13 +119,13 @@ def main() -> None:
     t: dict[str, float] = {}
 
     # warm the page cache and imports so neither side pays for them
-    demux_all(videos[:1]), decode_all(videos[:1])
+    read_all(videos[:1], decode=False), read_all(videos[:1], decode=True)
     ingest(raw, args.workdir / "store_warm", base, qa_plots=False)
     # plain ingest vs demux: interleaved rounds, medians (the machine is shared and noisy)
     rounds: dict[str, list[float]] = {"demux": [], "plain": []}
     for _ in range(args.rounds):
         with timed(t, "demux"):
-            demux_all(videos)
+            read_all(videos, decode=False)
         rounds["demux"].append(t["demux"])
         shutil.rmtree(args.workdir / "store_plain", ignore_errors=True)
         with timed(t, "plain"):
@@ -149,7 +136,7 @@ def main() -> None:
     with timed(t, "plain_qa"):
         ingest(raw, args.workdir / "store_plain_qa", base, qa_plots=True)
     with timed(t, "decode"):
-        decode_all(videos)
+        read_all(videos, decode=True)
     shutil.rmtree(args.workdir / "store_auto", ignore_errors=True)
     with timed(t, "auto"):
         ingest(raw, args.workdir / "store_auto", auto, qa_plots=False)

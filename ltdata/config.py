@@ -259,13 +259,19 @@ def load_pipeline(name_or_path: str | Path | None) -> Pipeline:
                 f"unknown pipeline {name_or_path!r}; bundled: {', '.join(bundled_pipelines())} "
                 "(or give a path to a .toml file)"
             )
+    return load_toml_dataclass(Pipeline, path, "pipeline file")
+
+
+def load_toml_dataclass(cls: type, path: str | Path, what: str) -> Any:
+    """A config dataclass from a TOML file, strictly (pipelines, training configs)."""
+    path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise LtdataError(f"{path}: pipeline file not found") from None
+    except (FileNotFoundError, IsADirectoryError):
+        raise LtdataError(f"{path}: {what} not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise LtdataError(f"{path}: invalid TOML: {exc}") from None
-    return parse_pipeline(data, where=str(path))
+    return _from_dict(cls, data, str(path))
 
 
 def apply_overrides(pipeline: Pipeline, overrides: dict[str, Any]) -> Pipeline:

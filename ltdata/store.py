@@ -89,6 +89,14 @@ def new_tmp_dir(parent: Path, name: str) -> Path:
     return Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent))
 
 
+def remove_leftover_dirs(parent: Path) -> None:
+    """Temp and replaced directories (`new_tmp_dir`, `replace_dir`) that a crashed writer left in `parent`."""
+    if parent.is_dir():
+        for p in parent.iterdir():
+            if p.name.startswith(".") and (".tmp-" in p.name or ".old-" in p.name) and p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+
+
 # ---------------------------------------------------------------------------- fingerprints
 
 

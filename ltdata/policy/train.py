@@ -18,7 +18,7 @@ from typing import Any, Callable, Literal
 import numpy as np
 import torch
 
-from ..config import parse_dataclass
+from ..config import load_toml_dataclass
 from ..errors import LtdataError
 from ..store import atomic_write_bytes, fingerprint
 from .checkpoint import PolicyMeta, load_train_state, load_weights, save_checkpoint
@@ -55,18 +55,7 @@ class TrainConfig:
 
 
 def load_train_config(path: str | Path | None) -> TrainConfig:
-    if path is None:
-        return TrainConfig()
-    import tomllib
-
-    p = Path(path)
-    if not p.is_file():
-        raise LtdataError(f"{p}: training config not found")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise LtdataError(f"{p}: not valid TOML ({exc})") from None
-    return parse_dataclass(TrainConfig, data, str(p))
+    return TrainConfig() if path is None else load_toml_dataclass(TrainConfig, path, "training config")
 
 
 @dataclass

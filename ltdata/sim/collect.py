@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -35,7 +34,7 @@ from ..errors import LtdataError
 from ..executor import Executor, LocalExecutor
 from ..schema import SIM_RGB
 from ..sources.raw import MANIFEST, RawEpisodeWriter
-from ..store import atomic_write_bytes, atomic_write_json, fingerprint
+from ..store import atomic_write_bytes, atomic_write_json, fingerprint, remove_leftover_dirs
 from . import constants as C
 from .env import EnvConfig, LanguageTableEnv
 from .instructions import generate
@@ -418,20 +417,12 @@ def _behaviour_dict(b: Behaviour) -> dict[str, Any]:
 # ---------------------------------------------------------------------------- the collection
 
 
-def _remove_leftovers(raw_dir: Path) -> None:
-    """Temp directories of a collection that crashed."""
-    if raw_dir.is_dir():
-        for p in raw_dir.iterdir():
-            if p.name.startswith(".") and (".tmp-" in p.name or ".old-" in p.name):
-                shutil.rmtree(p, ignore_errors=True)
-
-
 def collect(out: str | Path, cfg: CollectConfig, *, executor: Executor | None = None,
             progress: Callable[[EpisodeResult], None] | None = None) -> CollectReport:
     """Collect every episode of the plan under `out` (raw/ and labels/); finished ones are kept."""
     cfg.validate()
     out = Path(out).resolve()
-    _remove_leftovers(out / RAW_DIR)
+    remove_leftover_dirs(out / RAW_DIR)  # of a collection that crashed
     tasks = [EpisodeTask(out, cfg, i, eid, dur) for i, (eid, dur) in enumerate(cfg.episode_plan())]
     report = CollectReport(out)
     for result in (executor or LocalExecutor(1)).map_unordered(record_episode, tasks):

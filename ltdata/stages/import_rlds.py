@@ -49,7 +49,7 @@ from ..store import (
     replace_dir,
 )
 from ..sync.align import Aligned
-from .ingest import EPISODE_TABLE_SCHEMA, RUN_TABLE_SCHEMA, _run_rows, _steps_table
+from .ingest import EPISODE_TABLE_SCHEMA, RUN_TABLE_SCHEMA, run_rows, steps_table
 from .relabel_join import LABEL_SCHEMA, merge_segments
 
 STAGE = "ingest_rlds"
@@ -245,7 +245,7 @@ def _record(ep: EpisodeArrays, aligned: Aligned, camera: str, period_ns: int, so
            "primary_camera": camera, "cameras": [camera], "n_steps": n, "n_runs": 1, "start_ns": 0,
            "end_ns": int(aligned.time_ns[-1]), "duration_s": n * period_ns / NS_PER_S, "latency_s": 0.0,
            "latency_method": LATENCY_METHOD, "fingerprint": fp, "metadata": json.dumps(source, sort_keys=True)}
-    return {"row": row, "runs": _run_rows(ep.episode_id, aligned)}
+    return {"row": row, "runs": run_rows(ep.episode_id, aligned)}
 
 
 def _write_episode(store: Store, ep: EpisodeArrays, aligned: Aligned, camera: str, period_ns: int,
@@ -261,7 +261,7 @@ def _write_episode(store: Store, ep: EpisodeArrays, aligned: Aligned, camera: st
     tmp = new_tmp_dir(final.parent, ep.episode_id)
     try:
         atomic_write_parquet(tmp / image_file, pa.table({rlds.IMAGE_COLUMN: pa.array(ep.images, pa.binary())}))
-        atomic_write_parquet(tmp / "steps.parquet", _steps_table(ep.episode_id, aligned))
+        atomic_write_parquet(tmp / "steps.parquet", steps_table(ep.episode_id, aligned))
         atomic_write_parquet(tmp / f"frames.{camera}.parquet", frames)
         src = FrameSource("image_records", image_file, column=rlds.IMAGE_COLUMN, encoding=ep.encoding,
                           width=ep.width, height=ep.height)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -45,6 +46,7 @@ from ..store import (
     fingerprint,
     hash_file,
     new_tmp_dir,
+    remove_leftover_dirs,
     replace_dir,
 )
 from ..sync.align import Aligned, CameraTiming, StreamTiming, align
@@ -157,7 +159,7 @@ def latency_prepass(task: LatencyTask) -> dict[str, Any]:
     if cache.exists():
         cached = json.loads(cache.read_text())
         if cached.get("fingerprint") == fp:
-            return cached
+            return {**cached, "raw_dir": str(task.episode_dir)}
     try:
         ep = read_episode(task.episode_dir, task.pipeline, raw)
         cams = {}
@@ -170,7 +172,7 @@ def latency_prepass(task: LatencyTask) -> dict[str, Any]:
         return {}  # the sync pass reports the problem
     result = {"episode_id": raw.episode_id, "robot_id": raw.robot_id, "fingerprint": fp, "cameras": cams, "curves": curves}
     atomic_write_json(cache, result)
-    return result
+    return {**result, "raw_dir": str(task.episode_dir)}
 
 
 @dataclass(frozen=True)
@@ -229,12 +231,12 @@ class SyncTask:
     pipeline: Pipeline
     store_root: Path
     latencies: dict[str, LatencyChoice] | None  # None: the configured latency
-    qa_plots: bool = True
-    curves: dict[str, Any] | None = None
-    config_digest: str = ""  # fingerprint of the pipeline, computed once per ingest
+    qa_plots: bool
+    curves: dict[str, Any] | None  # the latency correlation curve per camera, for the QA picture
+    config_digest: str  # fingerprint of the pipeline, computed once per ingest
 
 
-def _steps_table(episode_id: str, aligned: Aligned) -> pa.Table:
+def steps_table(episode_id: str, aligned: Aligned) -> pa.Table:
     n = aligned.n_steps
 
     def vec(a: np.ndarray) -> pa.Array:
@@ -282,14 +284,12 @@ def _result_path(store_root: Path, key: str) -> Path:
 
 def sync_episode(task: SyncTask) -> dict[str, Any]:
     """Ingest one raw episode; returns its merge record (also saved for resumes)."""
-    pipeline = task.pipeline
     key = task.episode_dir.name
     try:
         raw = read_manifest(task.episode_dir)
         key = raw.episode_id
         lat_cfg = {c: v.to_dict() for c, v in (task.latencies or {}).items()}
-        digest = task.config_digest or fingerprint(pipeline.to_dict())
-        fp = fingerprint({"pipeline": digest, "latency": lat_cfg, "qa": task.qa_plots}, _input_hashes(raw))
+        fp = fingerprint({"pipeline": task.config_digest, "latency": lat_cfg, "qa": task.qa_plots}, _input_hashes(raw))
     except RejectError as exc:
         return {"key": key, "status": "rejected", "rejects": [exc.reject.to_dict()], "fingerprint": None, "resumed": False}
 
@@ -356,14 +356,14 @@ def _sync(task: SyncTask, raw: RawEpisode, fp: str) -> dict[str, Any]:
     final_dir = store_root / "episodes" / raw.episode_id
     tmp = new_tmp_dir(final_dir.parent, raw.episode_id)
     try:
-        atomic_write_parquet(tmp / "steps.parquet", _steps_table(raw.episode_id, aligned), **EPISODE_PARQUET)
+        atomic_write_parquet(tmp / "steps.parquet", steps_table(raw.episode_id, aligned), **EPISODE_PARQUET)
         for cam in ep.cameras:
             lat_ns = int(round(latencies[cam.spec.name].latency_s * NS_PER_S))
             frames = _frame_table(cam, lat_ns)
             atomic_write_parquet(tmp / f"frames.{cam.spec.name}.parquet", frames, **EPISODE_PARQUET)
             if cam.spec.name == raw.primary_camera.name:  # relabel-join's timeline index, built here in the workers
                 write_episode_timeline(tmp, raw.episode_id, frames, fp)
-        runs = _run_rows(raw.episode_id, aligned)
+        runs = run_rows(raw.episode_id, aligned)
         meta = {
             "episode_id": raw.episode_id,
             "raw_dir": str(task.episode_dir),
@@ -423,7 +423,7 @@ def _sync(task: SyncTask, raw: RawEpisode, fp: str) -> dict[str, Any]:
             "time_unit": robot.unit}
 
 
-def _run_rows(episode_id: str, aligned: Aligned) -> list[dict[str, Any]]:
+def run_rows(episode_id: str, aligned: Aligned) -> list[dict[str, Any]]:
     rows = []
     for r in range(aligned.n_runs):
         sel = np.flatnonzero(aligned.run == r)
@@ -481,35 +481,34 @@ def ingest(
         raise LtdataError(f"{raw_dir}: raw directory not found")
     executor = executor or LocalExecutor(1)
     store = Store.create(out, StoreInfo(control_rate_hz=pipeline.sync.control_rate_hz, pipeline=pipeline.to_dict()))
-    _remove_leftovers(store.root / "episodes")
+    remove_leftover_dirs(store.root / "episodes")  # of a crashed run (one writer per store at a time)
     dirs, problems = discover_episodes(raw_dir)
     rejects: list[Reject] = [p.reject for p in problems]
     if strict and rejects:
         raise LtdataError(f"--strict: {rejects[0]}")
 
-    latencies: dict[str, dict[str, LatencyChoice]] | None = None
+    auto = pipeline.camera_latency() is None
+    latencies: dict[str, dict[str, LatencyChoice]] = {}  # by raw episode directory
     curves: dict[str, Any] = {}
-    if pipeline.camera_latency() is None:
+    if auto:
         estimates = []
         for est in executor.map_unordered(latency_prepass, [LatencyTask(d, pipeline, store.root) for d in dirs]):
             if est:
                 estimates.append(est)
-                curves[est["episode_id"]] = est.get("curves")
             if progress:
                 progress("latency", 1, 0.0)
         estimates.sort(key=lambda e: e["episode_id"])
-        latencies = choose_latencies(estimates, pipeline.camera.latency_default_s)
-
+        chosen = choose_latencies(estimates, pipeline.camera.latency_default_s)
+        for est in estimates:
+            latencies[est["raw_dir"]] = chosen[est["episode_id"]]
+            curves[est["raw_dir"]] = est.get("curves")
     config_digest = fingerprint(pipeline.to_dict())
-
-    def task_for(d: Path) -> SyncTask:
-        eid = _peek_id(d)
-        lat = None if latencies is None else latencies.get(eid, {})
-        return SyncTask(d, pipeline, store.root, lat, qa_plots, curves.get(eid), config_digest)
+    tasks = [SyncTask(d, pipeline, store.root, latencies.get(str(d), {}) if auto else None, qa_plots, curves.get(str(d)),
+                      config_digest) for d in dirs]
 
     records: dict[str, dict[str, Any]] = {}
     seen_dirs: dict[str, str] = {}
-    for rec in executor.map_unordered(sync_episode, [task_for(d) for d in dirs]):
+    for rec in executor.map_unordered(sync_episode, tasks):
         key = rec["key"]
         if key in seen_dirs and rec.get("status") == "ok":
             rec = {"key": f"{key}@{rec['raw_dir']}", "status": "rejected", "rejects": [Reject(
@@ -525,11 +524,6 @@ def ingest(
     ok = [records[k] for k in sorted(records) if records[k]["status"] == "ok"]
     all_rejects = rejects + [Reject(**r) for k in sorted(records) for r in records[k]["rejects"]]
     _merge(store, ok, all_rejects)
-    methods: dict[str, int] = {}
-    units: dict[str, int] = {}
-    for rec in ok:
-        methods[rec["row"]["latency_method"]] = methods.get(rec["row"]["latency_method"], 0) + 1
-        units[rec["time_unit"]] = units.get(rec["time_unit"], 0) + 1
     return IngestReport(
         store=store.root,
         episodes=len(ok),
@@ -538,24 +532,9 @@ def ingest(
         hours=sum(r["duration_s"] for r in ok) / 3600.0,
         resumed=sum(1 for r in records.values() if r.get("resumed")),
         rejects=all_rejects,
-        latency_methods=methods,
-        time_units=units,
+        latency_methods=dict(Counter(rec["row"]["latency_method"] for rec in ok)),
+        time_units=dict(Counter(rec["time_unit"] for rec in ok)),
     )
-
-
-def _remove_leftovers(episodes_dir: Path) -> None:
-    """Temp directories of a crashed run (one writer per store at a time)."""
-    if episodes_dir.is_dir():
-        for p in episodes_dir.iterdir():
-            if p.name.startswith(".") and (".tmp-" in p.name or ".old-" in p.name):
-                shutil.rmtree(p, ignore_errors=True)
-
-
-def _peek_id(episode_dir: Path) -> str:
-    try:
-        return read_manifest(episode_dir).episode_id
-    except RejectError:
-        return episode_dir.name
 
 
 def _merge(store: Store, ok: list[dict[str, Any]], rejects: list[Reject]) -> None:
