@@ -6,7 +6,8 @@ segments, 5 Hz), identical codec settings everywhere (libsvtav1, yuv420p, g=2, c
   ltdata      publish(), one worker (and two)
   lerobot     decode with PyAV (each source video once, needed frames resized), then
               LeRobotDataset.create / add_frame / save_episode / finalize
-  floor       decode the needed frames + resize + encode one piece per episode, nothing else
+  floor       decode the needed frames + resize + encode every episode back to back with one
+              encoder per source video (the fewest encoder starts), nothing else
 Targets: ltdata (1 worker) <= 1.3x the floor, and >= 4x faster than the LeRobot path.
 
     python benchmarks/publish_lerobot.py [--quick] [--workdir bench_out/publish_lerobot]
@@ -96,11 +97,12 @@ def run_floor(store: Store, out: Path) -> int:
     codec, n = lr.VideoCodec(), 0
     for eid, sels in by_src.items():
         frames = decode_needed(store, eid, sels, Resize(320, 180))
-        for i, (p, sel, _) in enumerate(sels):
-            video = lr.EpisodeVideo(out / f"{eid}_{i}.mp4", 5, 320, 180, codec)
+        video = lr.VideoPiece(out / f"{eid}.mp4", 5, 320, 180, codec)  # one encoder per source: the fewest starts
+        for p, sel, _ in sels:
+            video.start_episode()
             for k in sel:
                 video.add(frames[int(k)])
-            n += video.close()
+        n += video.close()
     return n
 
 
@@ -162,11 +164,11 @@ def floor_psnr(out: Path, store: Store) -> float:
     import av
 
     vals = []
-    for i, (p, sel, _) in enumerate(sels[:6]):
-        with av.open(str(out / f"{eid}_{i}.mp4")) as c:
-            for fr, k in zip(c.decode(video=0), sel):
-                a, b = fr.to_ndarray(format="rgb24").astype(np.float64), frames[int(k)].astype(np.float64)
-                vals.append(10 * np.log10(255.0**2 / max(np.mean((a - b) ** 2), 1e-12)))
+    want = [k for _, sel, _ in sels[:6] for k in sel]
+    with av.open(str(out / f"{eid}.mp4")) as c:
+        for fr, k in zip(c.decode(video=0), want):
+            a, b = fr.to_ndarray(format="rgb24").astype(np.float64), frames[int(k)].astype(np.float64)
+            vals.append(10 * np.log10(255.0**2 / max(np.mean((a - b) ** 2), 1e-12)))
     return float(np.mean(vals))
 
 

@@ -23,6 +23,9 @@ def train_command(
     workers: Optional[int] = typer.Option(None, "--workers", "-j", help="DataLoader worker processes."),
     device: Optional[str] = typer.Option(None, help="auto | cpu | cuda."),
     cache_dir: Optional[str] = typer.Option(None, help="Keep decoded frames here (small datasets)."),
+    eval_every: Optional[int] = typer.Option(None, help="Evaluate in the simulator every N steps (0 = never)."),
+    eval_families: Optional[str] = typer.Option(None, help="Comma-separated task families for --eval-every."),
+    eval_episodes: Optional[int] = typer.Option(None, help="Episodes per family for --eval-every."),
     resume: bool = typer.Option(False, help="Continue from OUT/checkpoints/last."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
@@ -45,6 +48,12 @@ def train_command(
         cfg.device = device
     if cache_dir is not None:
         cfg.loader.cache_dir = cache_dir
+    if eval_every is not None:
+        cfg.sim_eval.every = eval_every
+    if eval_families is not None:
+        cfg.sim_eval.families = [f.strip() for f in eval_families.split(",") if f.strip()]
+    if eval_episodes is not None:
+        cfg.sim_eval.episodes = eval_episodes
     with progress_bar() as bar:
         task = bar.add_task("training", total=cfg.steps, extra="")
 

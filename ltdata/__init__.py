@@ -3,7 +3,7 @@
 Stages: ingest -> relabel-join -> publish (LeRobot / RLDS) -> train / eval / run.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 
 def __getattr__(name: str):

@@ -53,6 +53,7 @@ class LatencyEstimationConfig:
     max_stderr_s: float = 0.005  # confidence: spread of the per-block lags / sqrt(blocks)
     blocks: int = 6
     diff_threshold: int = 20  # grey levels; smaller differences are codec noise and shading
+    change_smooth_s: float = 0.09  # box smoothing before the rates of change are taken
     width: int = 160  # motion energy is computed on a grey image about this wide
 
 

@@ -94,8 +94,6 @@ def test_latency_auto_estimates_are_near_the_truth(ingested_auto):
     assert len(own) == 2 and all(abs(v - LATENCY) < 0.04 for v in own.values()), own
 
 
-@pytest.mark.xfail(reason="known: on 20 s sim episodes the motion-energy estimate scatters ~10 ms around the truth "
-                          "and is often not confident (falls back to the 80 ms default); see docs/collect.md")
 def test_latency_auto_within_10ms(ingested_auto):
     for ep in ingested_auto.episodes().to_pylist():
         assert ep["latency_method"] != "fallback" and abs(ep["latency_s"] - LATENCY) < 0.010

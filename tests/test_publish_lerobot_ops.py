@@ -235,3 +235,41 @@ def test_load_store_and_dataset_agree(store, published):
     assert len(ep_d.frames("main")[1:4]) == 3
     with pytest.raises(LtdataError):
         ltdata.load(store.root / "episodes")
+
+
+def test_lanes_put_episodes_that_share_no_step_on_one_encoder():
+    from ltdata.stages.publish import PlannedEpisode, lanes
+
+    def ep(run, a, b):
+        return PlannedEpisode(f"{run}-{a}-{b}", "e", run, a, b, "t", "train")
+
+    # plan order: by run, then first step. (0, 0-9) and (0, 5-14) overlap; (0, 10-12) follows the first.
+    eps = (ep(0, 0, 9), ep(0, 5, 14), ep(0, 10, 12), ep(0, 13, 20), ep(0, 15, 15), ep(1, 0, 3))
+    assert lanes(eps) == [0, 1, 0, 0, 1, 0]
+    assert lanes(()) == []
+
+
+def test_odd_length_episodes_back_to_back_in_one_piece_read_back_exactly(store, tmp_path, monkeypatch):
+    started = []
+    real_init = lr.VideoPiece.__init__
+
+    def counting_init(self, *args, **kwargs):
+        started.append(args[0])
+        real_init(self, *args, **kwargs)
+
+    monkeypatch.setattr(lr.VideoPiece, "__init__", counting_init)  # one worker: the pieces are made in-process
+    st = copy_store(store, tmp_path / "store")
+    spans = []
+    for r in st.runs().to_pylist():  # consecutive segments of 3, 5, 4, ... steps: one lane, keyframes at odd frames
+        a, k = 0, 0
+        while a + 2 < r["n_steps"]:
+            b = min(r["n_steps"] - 1, a + (3, 5, 4)[k % 3] - 1)
+            spans.append((r["episode_id"], r["run"], a, b, "push the red moon left"))
+            a, k = b + 1, k + 1
+    write_segments(st, spans)
+    out = tmp_path / "ds"
+    report = publish(st.root, out, small_pipeline(), executor=LocalExecutor(1))
+    assert report.episodes == len(spans) > 6
+    assert len(started) == st.episodes().num_rows  # one encoder per store episode, not one per output episode
+    assert lr.validate(out, decode=True) == []
+    check_against_store(out, st)

@@ -103,3 +103,22 @@ def test_an_episode_the_format_cannot_hold_is_rejected_alone(lt_store, tmp_path)
     assert [(r.record, r.reason) for r in rep.rejects] == [(long_id, Reason.BAD_FEATURE.value)]
     assert "512" in rep.rejects[0].message
     assert len(Store.open(store_dir).rejects("publish")) == 1
+
+
+def test_a_publish_that_dies_while_writing_resumes_from_the_worker_pieces(lt_store, tmp_path, monkeypatch):  # noqa: F811
+    clean = publish(lt_store, tmp_path / "clean", _pipeline(), fmt="rlds")
+    real_write = rlds.RldsFormat.write
+
+    def dies(self, root, job, episodes, info, append_from):
+        for _ in episodes:  # every store episode's piece is made, then the parent dies
+            pass
+        raise KeyboardInterrupt("killed while writing shards")
+
+    monkeypatch.setattr(rlds.RldsFormat, "write", dies)
+    with pytest.raises(KeyboardInterrupt):
+        publish(lt_store, tmp_path / "out", _pipeline(), fmt="rlds")
+    assert not (tmp_path / "out").exists() and list((tmp_path / ".out.partial").glob("pieces/*/result.pkl"))
+    monkeypatch.setattr(rlds.RldsFormat, "write", real_write)
+    again = publish(lt_store, tmp_path / "out", _pipeline(), fmt="rlds")
+    assert again.resumed_sources == 3 and (again.episodes, again.frames) == (clean.episodes, clean.frames)
+    assert _shards(tmp_path / "out") == _shards(tmp_path / "clean")

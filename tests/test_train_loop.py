@@ -205,3 +205,30 @@ def test_cli_train_runs_and_reports(toy_dataset, tmp_path):  # noqa: F811
     assert tuple(load_policy(summary["checkpoint"]).image_size) == (45, 80)  # --image-size is WIDTHxHEIGHT
     res = CliRunner().invoke(app, ["train", "--dataset", str(tmp_path), "--out", str(tmp_path / "x")])
     assert res.exit_code == 2 and "not a LeRobot v3.0 dataset" in res.output
+
+
+def test_periodic_sim_eval_records_success_per_family(toy_dataset, tmp_path):  # noqa: F811
+    pytest.importorskip("pybullet")
+    cfg = tiny_config(2)
+    cfg.sim_eval.every, cfg.sim_eval.episodes, cfg.sim_eval.max_steps = 1, 1, 3
+    cfg.sim_eval.families = ["block2block", "block2absolutelocation"]
+    cfg.sim_eval.workers = 2  # worker processes share the cores; the trainer keeps its own threads
+    threads = torch.get_num_threads()
+    train(toy_dataset, tmp_path / "run", cfg)
+    assert torch.get_num_threads() == threads
+    sim_rows = [r for r in _metrics(tmp_path / "run") if "sim_success" in r]
+    assert [r["step"] for r in sim_rows] == [1, 2]
+    for r in sim_rows:
+        assert set(r["sim_success"]) == set(r["sim_spl"]) == set(cfg.sim_eval.families)
+        assert all(0.0 <= v <= 1.0 for v in r["sim_success"].values())
+    assert (tmp_path / "run" / "checkpoints" / "step_000001" / "policy.json").is_file()
+    assert (tmp_path / "run" / "learning_curve.png").stat().st_size > 1000
+
+
+def test_periodic_sim_eval_with_an_unknown_family_fails_before_training(toy_dataset, tmp_path):  # noqa: F811
+    pytest.importorskip("pybullet")
+    cfg = tiny_config(2)
+    cfg.sim_eval.every, cfg.sim_eval.families = 1, ["block2nowhere"]
+    with pytest.raises(LtdataError, match="unknown task family block2nowhere"):
+        Trainer(toy_dataset, tmp_path / "run", cfg)
+    assert not (tmp_path / "run").exists()

@@ -8,9 +8,11 @@ Written from the format as stock ``LeRobotDataset`` (lerobot 0.4.x) reads it::
     videos/<key>/chunk-XXX/file-YYY.mp4          episodes back to back, constant frame rate
     meta/ltdata/...                              ltdata's sidecar (stock LeRobot never looks there)
 
-Episodes are encoded one per piece (``EpisodeVideo``, in worker processes) and the parent
-remuxes pieces into the rollover files without re-encoding (``DatasetWriter``), so frame k of
-an episode sits exactly at ``from_timestamp + k / fps``.
+Episodes are encoded in pieces (``VideoPiece``, in worker processes): one mp4 holds one or
+more episodes back to back, each starting on a forced keyframe, so one encoder serves many
+episodes. The parent remuxes each episode's packets into the rollover files without
+re-encoding (``DatasetWriter``), so frame k of an episode sits exactly at
+``from_timestamp + k / fps``.
 """
 
 from __future__ import annotations
@@ -89,29 +91,52 @@ def open_encoder(path: Path, fps: int, width: int, height: int, codec: VideoCode
     return container, stream
 
 
-class EpisodeVideo:
-    """One episode of one camera, encoded to its own mp4 piece (worker side)."""
+class VideoPiece:
+    """Episodes of one camera encoded back to back into one mp4 (worker side).
+
+    `start_episode` makes the next frame a keyframe and returns its frame number, so each episode
+    can be cut out by packets alone (`VideoSpan`). An encoder start costs ~10 ms (SVT-AV1), as much
+    as encoding a few frames, and most episodes are a few dozen frames long."""
 
     def __init__(self, path: Path, fps: int, width: int, height: int, codec: VideoCodec):
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
         self._container, self._stream = open_encoder(path, fps, width, height, codec)
         self.n = 0
+        self._key_next = True
+        self.closed = False
+
+    def start_episode(self) -> int:
+        self._key_next = True
+        return self.n
 
     def add(self, rgb: np.ndarray) -> None:
         import av
 
         frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
         frame.pts = self.n
+        if self._key_next:
+            frame.pict_type = av.video.frame.PictureType.I
+            self._key_next = False
         self.n += 1
         for packet in self._stream.encode(frame):
             self._container.mux(packet)
 
     def close(self) -> int:
-        for packet in self._stream.encode():
-            self._container.mux(packet)
-        self._container.close()
+        if not self.closed:
+            for packet in self._stream.encode():
+                self._container.mux(packet)
+            self._container.close()
+            self.closed = True
         return self.n
+
+
+@dataclass(frozen=True)
+class VideoSpan:
+    """Frames start..start+length-1 of an encoded piece: one episode of one camera."""
+
+    path: Path
+    start: int = 0
 
 
 # ---------------------------------------------------------------------------- stats
@@ -121,15 +146,25 @@ def vector_stats(values: np.ndarray) -> dict[str, np.ndarray]:
     """min/max/mean/std/count/quantiles per dimension of an (n, d) array (float64 maths, exact)."""
     v = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
     out = {"min": v.min(0), "max": v.max(0), "mean": v.mean(0), "std": v.std(0), "count": np.array([len(v)])}
-    for name, q in QUANTILES.items():
-        out[name] = np.quantile(v, q, axis=0)
+    out.update(zip(QUANTILES, _quantiles(v, tuple(QUANTILES.values()))))
     return out
+
+
+def _quantiles(v: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
+    """np.quantile's default (linear) rule along axis 0 from one sort: np.quantile itself costs
+    ~0.1 ms per call, which adds up over thousands of short episodes."""
+    srt = np.sort(v, axis=0)
+    pos = np.asarray(qs) * (len(v) - 1)
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, len(v) - 1)
+    frac = (pos - lo)[:, None]
+    return srt[lo] + (srt[hi] - srt[lo]) * frac
 
 
 def image_hist(rgb: np.ndarray) -> np.ndarray:
     """(3, 256) per-channel value counts of one HxWx3 uint8 frame."""
-    flat = rgb.reshape(-1, 3)
-    return np.stack([np.bincount(flat[:, c], minlength=256) for c in range(3)]).astype(np.int64)
+    planar = np.ascontiguousarray(rgb.reshape(-1, 3).T)  # bincount runs faster on contiguous rows
+    return np.stack([np.bincount(planar[c], minlength=256) for c in range(3)]).astype(np.int64)
 
 
 def hist_stats(hist: np.ndarray, n_frames: int) -> dict[str, np.ndarray]:
@@ -233,7 +268,7 @@ class EpisodeData:
     task: str
     length: int
     columns: dict[str, np.ndarray]  # non-default, non-video features: (length, d) float32
-    videos: dict[str, Path]  # video key -> encoded piece
+    videos: dict[str, VideoSpan]  # video key -> where its frames are encoded
     image_hists: dict[str, np.ndarray]  # video key -> (3, 256)
     sidecar: dict[str, Any] = field(default_factory=dict)
 
@@ -292,12 +327,32 @@ class _RollingVideo:
         self._bytes = 0
         self._frames = 0
 
-    def add(self, piece: Path, length: int) -> tuple[int, int, float, float]:
+    def add(self, span: VideoSpan, length: int) -> tuple[int, int, float, float]:
         import av
 
-        size = piece.stat().st_size
+        piece = span.path
         with av.open(str(piece)) as src:
             sstream = src.streams.video[0]
+            tb = sstream.time_base
+            ticks = Fraction(1, self.fps) / tb
+            if ticks.denominator != 1:
+                raise LtdataError(f"{piece}: time base {tb} cannot carry {self.fps} fps frames exactly")
+            ticks = int(ticks)
+            first, stop = span.start * ticks, (span.start + length) * ticks
+            if first:
+                src.seek(first, stream=sstream, backward=True, any_frame=False)
+            packets = []
+            for packet in src.demux(sstream):
+                if packet.dts is None or packet.pts < first:
+                    continue
+                if packet.pts >= stop:
+                    break
+                if not packets and (packet.pts != first or not packet.is_keyframe):
+                    raise LtdataError(f"{piece}: frame {span.start} is not a keyframe at the start of an episode")
+                packets.append(packet)
+            if len(packets) != length:
+                raise LtdataError(f"{piece}: {len(packets)} encoded frames for an episode of {length}")
+            size = sum(pk.size for pk in packets)
             if self._out is None or self._bytes + size > self.limit:
                 self._close()
                 self.pos.advance(self.chunks_size)
@@ -307,23 +362,15 @@ class _RollingVideo:
                 self._stream = self._out.add_stream_from_template(sstream, opaque=True)
                 self._stream.time_base = sstream.time_base
                 self._bytes = self._frames = 0
-            tb = sstream.time_base
-            ticks = Fraction(1, self.fps) / tb
-            if ticks.denominator != 1 or tb != self._stream.time_base:
-                raise LtdataError(f"{piece}: time base {tb} cannot carry {self.fps} fps frames exactly")
-            shift = self._frames * int(ticks)
-            n = 0
-            for packet in src.demux(sstream):
-                if packet.dts is None:
-                    continue
+            if tb != self._stream.time_base:
+                raise LtdataError(f"{piece}: time base {tb} differs from the open video file's {self._stream.time_base}")
+            shift = self._frames * ticks - first
+            for packet in packets:
                 packet.pts += shift
                 packet.dts += shift
-                packet.duration = int(ticks)
+                packet.duration = ticks
                 packet.stream = self._stream
                 self._out.mux(packet)
-                n += 1
-        if n != length:
-            raise LtdataError(f"{piece}: {n} encoded frames for an episode of {length}")
         start = self._frames / self.fps
         self._frames += length
         self._bytes += size

@@ -42,7 +42,7 @@ from ..schema import INSTRUCTION_LENGTH, Reason, Reject
 
 if TYPE_CHECKING:  # the publish stage imports this module; only its types are needed here
     from ..config import Pipeline
-    from ..stages.publish import Job, PublishedEpisode
+    from ..stages.publish import Job, PlannedEpisode, PublishedEpisode
     from ..store import Store
 
 STAGE = "rlds"
@@ -552,7 +552,7 @@ class _RldsSink:
 
         rec = _published_episode(episode, self.frames, self.spec.cameras[0])
         atomic_write_bytes(self.path, EpisodeEncoder(self.spec).encode(rec, self.key))
-        return {"pieces": {"record": str(self.path)}, "split": rec.split, "steps": rec.n_steps,
+        return {"pieces": {"record": {"path": str(self.path)}}, "split": rec.split, "steps": rec.n_steps,
                 "tasks": sorted({t for t in rec.instructions if t})}
 
     def abort(self) -> None:
@@ -602,8 +602,9 @@ class RldsFormat:
     def spec(self, job: Job) -> RldsSpec:
         return self.spec_for(job.width, job.height, job.cameras, job.fps)
 
-    def sink(self, job: Job, work_dir: Path, key: str) -> _RldsSink:
-        return _RldsSink(self.spec(job), work_dir, key)
+    def sinks(self, job: Job, work_dir: Path, episodes: tuple[PlannedEpisode, ...]) -> list[_RldsSink]:
+        spec = self.spec(job)
+        return [_RldsSink(spec, work_dir, p.key) for p in episodes]
 
     def is_dataset(self, path: Path) -> bool:
         try:
@@ -626,7 +627,7 @@ class RldsFormat:
         tasks: set[str] = set()
         for ep in episodes:
             art = ep.artifacts
-            writer.add(art["split"], Path(art["pieces"]["record"]).read_bytes())
+            writer.add(art["split"], Path(art["pieces"]["record"]["path"]).read_bytes())
             n_eps += 1
             n_steps += art["steps"]
             tasks.update(art["tasks"])

@@ -1,7 +1,7 @@
 """The LAVA training loop: Adam, MSE on z-scored actions, validation, checkpoints, resume, curves.
 
 A run directory holds checkpoints/step_NNNNNN/ (and checkpoints/last, the newest), metrics.jsonl
-(one row per logged step and per validation) and learning_curve.png. `resume` continues from
+(one row per logged step, per validation and per in-simulator evaluation) and learning_curve.png. `resume` continues from
 checkpoints/last with the same optimizer, counters, RNG and data order, so a resumed run ends
 with the weights an uninterrupted one would have (on CPU, where kernels are deterministic).
 """
@@ -30,6 +30,19 @@ Switch = Literal["auto", "on", "off"]
 
 
 @dataclass
+class SimEvalSettings:
+    """Periodic `ltdata eval` of the newest weights in the simulator (needs the `sim` extra): a loss
+    curve says the fit improves, success per family says the robot does."""
+
+    every: int = 0  # optimizer steps; 0 = off. Each evaluation also writes a checkpoint.
+    families: list[str] = field(default_factory=lambda: ["block2block"])
+    episodes: int = 10  # per family, seeded: the same scenes at every evaluation
+    max_steps: int = 100
+    block_set: str = "BLOCK_4"
+    workers: int = 1
+
+
+@dataclass
 class TrainConfig:
     """`ltdata train` settings (TOML sections: model, loader, text_encoder); defaults are the paper's
     optimizer with a batch that fits one machine."""
@@ -49,6 +62,7 @@ class TrainConfig:
     model: LavaConfig = field(default_factory=LavaConfig)
     loader: LoaderConfig = field(default_factory=LoaderConfig)
     text_encoder: TextEncoderSpec = field(default_factory=TextEncoderSpec)
+    sim_eval: SimEvalSettings = field(default_factory=SimEvalSettings)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -105,7 +119,9 @@ class Trainer:
         self.train_stream = WindowStream(self.ds, train_eps, cfg.loader, True, size, cfg.model.history)
         self.val_stream = WindowStream(self.ds, val_eps, cfg.loader, False, size, cfg.model.history) if val_eps else None
         self.step, self.epoch, self.batch_in_epoch = 0, 0, 0
-        settings = {k: v for k, v in cfg.to_dict().items() if k != "steps"}  # a resume may extend the run
+        if cfg.sim_eval.every:
+            self._check_sim_eval()
+        settings = {k: v for k, v in cfg.to_dict().items() if k not in ("steps", "sim_eval")}  # a resume may change these
         self.fingerprint = fingerprint({"train": settings, "dataset": str(self.ds.root)}, [self.ds.fingerprint()])
 
     # ------------------------------------------------------------------ pieces
@@ -140,6 +156,28 @@ class Trainer:
         self.model.train()
         self.text.train()
         return total / max(n, 1)
+
+    def _check_sim_eval(self) -> None:
+        try:
+            import pybullet  # noqa: F401
+
+            from ..sim.tasks import check_families
+        except ImportError as exc:
+            raise LtdataError(f"sim_eval.every needs the simulator: pip install 'ltdata[sim]' ({exc})") from None
+        check_families(self.cfg.sim_eval.families)
+        if self.cfg.sim_eval.episodes < 1 or self.cfg.sim_eval.max_steps < 1:
+            raise LtdataError("sim_eval: episodes and max_steps must be at least 1")
+
+    def sim_evaluate(self, checkpoint: Path) -> dict[str, Any]:
+        """Success rate and SPL per family of `checkpoint`, run at the dataset's control rate."""
+        from ..sim.evaluate import EvalConfig, evaluate
+
+        s = self.cfg.sim_eval
+        report = evaluate(EvalConfig(policy=str(checkpoint), families=tuple(s.families), episodes=s.episodes,
+                                     max_steps=s.max_steps, block_set=s.block_set, workers=s.workers,
+                                     control_rate_hz=self.ds.fps, device=str(self.device)))
+        return {"sim_success": {f.family: f.success_rate for f in report.families},
+                "sim_spl": {f.family: f.spl for f in report.families}}
 
     def meta(self) -> PolicyMeta:
         return PolicyMeta(model=self.cfg.model, text_encoder=self.cfg.text_encoder, text_dim=self.text.dim,
@@ -196,6 +234,7 @@ class Trainer:
         self.text.train()
         stream = self.batches()
         loss_sum, loss_n, samples, t0 = 0.0, 0, 0, time.perf_counter()
+        paused = 0.0  # seconds spent validating, evaluating and saving: not training throughput
         last_loss, val_loss = float("nan"), None
         while self.step < cfg.steps:
             self.optimizer.zero_grad(set_to_none=True)
@@ -212,19 +251,24 @@ class Trainer:
             if on_step:
                 on_step(self.step, cfg.steps, step_loss)
             if self.step % cfg.log_every == 0 or self.step == cfg.steps:
-                rate = samples / max(time.perf_counter() - t0, 1e-9)
+                rate = samples / max(time.perf_counter() - t0 - paused, 1e-9)
                 rows.append({"step": self.step, "train_loss": loss_sum / loss_n, "samples_per_s": rate})
                 loss_sum, loss_n = 0.0, 0
+            pause_start = time.perf_counter()
             if (cfg.val_every and self.step % cfg.val_every == 0) or self.step == cfg.steps:
                 val_loss = self.validate()
                 if val_loss is not None:
                     rows.append({"step": self.step, "val_loss": val_loss})
-            if self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
-                self.save()
+            sim_due = bool(cfg.sim_eval.every) and self.step % cfg.sim_eval.every == 0
+            if sim_due or self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
+                path = self.save()
+                if sim_due:
+                    rows.append({"step": self.step, **self.sim_evaluate(path)})
                 _write_metrics(metrics_path, rows)
                 plot_learning_curve(rows, self.out / "learning_curve.png")
+            paused += time.perf_counter() - pause_start
         stream.close()
-        rate = samples / max(time.perf_counter() - t0, 1e-9)
+        rate = samples / max(time.perf_counter() - t0 - paused, 1e-9)
         return TrainResult(self.out, self.out / "checkpoints" / "last", self.step, last_loss, val_loss, rate)
 
 
@@ -239,7 +283,7 @@ def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
 
 
 def plot_learning_curve(rows: list[dict[str, Any]], path: Path) -> None:
-    """Train and validation MSE against step, log scale."""
+    """Train and validation MSE against step, log scale; simulator success per family below it."""
     import io
 
     import matplotlib
@@ -247,16 +291,29 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    sim_rows = [r for r in rows if "sim_success" in r]
+    fig, axes = plt.subplots(2 if sim_rows else 1, 1, figsize=(6, 6 if sim_rows else 3.5), dpi=100, sharex=True,
+                             squeeze=False)
+    ax = axes[0, 0]
     for key, style in (("train_loss", "-"), ("val_loss", "o-")):
         pts = [(r["step"], r[key]) for r in rows if key in r and np.isfinite(r[key])]
         if pts:
             ax.plot(*zip(*pts), style, label=key.replace("_", " "), markersize=3)
-    ax.set_xlabel("optimizer step")
     ax.set_ylabel("MSE (normalized actions)")
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
-    ax.legend()
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend()
+    if sim_rows:
+        ax = axes[1, 0]
+        for family in sorted({f for r in sim_rows for f in r["sim_success"]}):
+            pts = [(r["step"], r["sim_success"][family]) for r in sim_rows if family in r["sim_success"]]
+            ax.plot(*zip(*pts), "o-", label=family, markersize=3)
+        ax.set_ylabel("success in the simulator")
+        ax.set_ylim(-0.05, 1.05)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    axes[-1, 0].set_xlabel("optimizer step")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")

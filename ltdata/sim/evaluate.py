@@ -9,6 +9,7 @@ commanded effector path and l_i `Task.shortest_path` at reset (docs/eval.md).
 from __future__ import annotations
 
 import math
+import multiprocessing
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -174,10 +175,20 @@ def _worker_setup(cfg: EvalConfig, seed: int, factory: PolicyFactory | None) -> 
     else:
         key = ("policy", cfg.policy, cfg.device)
         if key not in _WORKER:
+            if cfg.workers > 1 and multiprocessing.parent_process() is not None:
+                _share_cpu_threads(cfg.workers)  # in a worker process, never in the caller's
             _WORKER[key] = make_policy(cfg.policy, None, seed, cfg.device)
         policy = _WORKER[key]
     env.rgb_observations = SIM_RGB in policy.observation_keys
     return env, policy
+
+
+def _share_cpu_threads(workers: int) -> None:
+    """Give each worker's torch its share of the cores: batch-1 inference in several processes that
+    each spin up every core's worth of threads is many times slower than one thread each."""
+    import torch
+
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))
 
 
 def run_episode(job: EpisodeJob) -> EpisodeResult:

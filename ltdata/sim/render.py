@@ -4,14 +4,17 @@
 reference does. "fast" gives the same picture for less: the static scene (floor, board) is
 rendered once and cached with its depth; each frame renders only the moving bodies in a mirror
 scene (a second, visual-only PyBullet client) and composites them by depth; arm links outside the
-view are dropped from the mirror. (Drawing the arm with its collision meshes was measured too:
-faster, but ~26 dB against the reference frame, so it is not used.)
+view are dropped from the mirror, and the arm's meshes are drawn with nearby vertices merged
+(`simplified_mesh`). (Drawing the arm with its collision meshes was measured too: faster, but
+~26 dB against the reference frame, so it is not used.)
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,11 +36,15 @@ class Camera:
     view: tuple[float, ...]
     proj: tuple[float, ...]
 
-    def to_pixels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """World points (n, 3) -> pixel (col, row) and whether each lies in front of the camera."""
+    @functools.cached_property
+    def _world_to_clip(self) -> np.ndarray:
         v = np.asarray(self.view).reshape(4, 4).T  # PyBullet matrices are column-major
         pr = np.asarray(self.proj).reshape(4, 4).T
-        hom = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ (pr @ v).T
+        return (pr @ v).T
+
+    def to_pixels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points (n, 3) -> pixel (col, row) and whether each lies in front of the camera."""
+        hom = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ self._world_to_clip
         w = hom[:, 3]
         ndc = hom[:, :2] / np.where(np.abs(w) < 1e-9, 1e-9, w)[:, None]
         cols = (ndc[:, 0] + 1) * 0.5 * self.width
@@ -65,6 +72,34 @@ def _image(client: int, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
                                             flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=client)
     rgb = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)[:, :, :3]
     return rgb, np.asarray(depth, dtype=np.float32).reshape(cam.height, cam.width)
+
+
+@functools.lru_cache(maxsize=32)
+def simplified_mesh(filename: str, grid: float) -> tuple[list, list, list] | None:
+    """A binary STL's triangles with vertices merged per `grid`-sized cell (vertex clustering),
+    degenerate triangles dropped, flat normals: (vertices, indices, normals) for createVisualShape,
+    or None when the file is not a binary STL (the caller then loads it as it is)."""
+    path = Path(filename)
+    if path.suffix.lower() != ".stl" or not path.is_file():
+        return None
+    data = path.read_bytes()
+    n = int.from_bytes(data[80:84], "little") if len(data) >= 84 else -1
+    if n < 0 or len(data) != 84 + 50 * n:
+        return None  # an ASCII STL
+    record = np.dtype([("normal", "<f4", 3), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+    tris = np.frombuffer(data, dtype=record, count=n, offset=84)["v"].astype(np.float64)
+    flat = tris.reshape(-1, 3)
+    _, cell_of = np.unique(np.floor(flat / grid).astype(np.int64), axis=0, return_inverse=True)
+    cell_of = cell_of.ravel()
+    centre = np.zeros((cell_of.max() + 1, 3))
+    np.add.at(centre, cell_of, flat)
+    centre /= np.bincount(cell_of)[:, None]
+    t = cell_of.reshape(-1, 3)
+    kept = centre[t[(t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 0] != t[:, 2])]]
+    normals = np.cross(kept[:, 1] - kept[:, 0], kept[:, 2] - kept[:, 0])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    verts = kept.reshape(-1, 3)  # three vertices of its own per triangle: flat shading, as STL files load
+    return verts.tolist(), list(range(len(verts))), np.repeat(normals, 3, axis=0).tolist()
 
 
 class ReferenceRenderer:
@@ -101,18 +136,23 @@ class FastRenderer:
         self._effector = self._copy_body(scene["effector"])
         self._arm = scene["arm"]
         self._links = self._arm_links()  # link index -> (visual shape, mirror body or None)
+        self._link_ids = list(self._links)
 
     def _copy_body(self, body: int) -> int:
         """A visual-only copy in the mirror of a single-link body of the physics scene."""
         vis = p.getVisualShapeData(body, physicsClientId=self._src)[0]
-        shape = self._shape_from_data(vis[2], vis[3], vis[4], vis[5], vis[6], vis[7])
+        shape = self._shape_from_data(vis[2], vis[3], vis[4], vis[5], vis[6], vis[7], simplify=False)
         pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=self._src)
         return p.createMultiBody(0, -1, shape, basePosition=pos, baseOrientation=orn, physicsClientId=self._mirror)
 
-    def _shape_from_data(self, geom: int, dims, filename: bytes, local_pos, local_orn, rgba) -> int:
+    def _shape_from_data(self, geom: int, dims, filename: bytes, local_pos, local_orn, rgba, simplify: bool = True) -> int:
         m = self._mirror
         kw = dict(rgbaColor=rgba, visualFramePosition=local_pos, visualFrameOrientation=local_orn, physicsClientId=m)
         if geom == p.GEOM_MESH:
+            mesh = simplified_mesh(filename.decode(), C.ARM_RENDER_GRID_M / max(dims)) if simplify else None
+            if mesh is not None:
+                verts, idx, normals = mesh
+                return p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=idx, normals=normals, meshScale=dims, **kw)
             return p.createVisualShape(p.GEOM_MESH, fileName=filename.decode(), meshScale=dims, **kw)
         if geom == p.GEOM_BOX:
             return p.createVisualShape(p.GEOM_BOX, halfExtents=[d / 2 for d in dims], **kw)
@@ -136,35 +176,38 @@ class FastRenderer:
             p.resetBasePositionAndOrientation(mirror, pos, orn, physicsClientId=m)
         pos, orn = p.getBasePositionAndOrientation(self._effector_src, physicsClientId=src)
         p.resetBasePositionAndOrientation(self._effector, pos, orn, physicsClientId=m)
-        for link, entry in self._links.items():
-            visible = self._in_view(link)
-            if visible and entry[1] is None:
+        visible = self._in_view()
+        for link, show in zip(self._link_ids, visible):
+            entry = self._links[link]
+            if show and entry[1] is None:
                 entry[1] = p.createMultiBody(0, -1, entry[0], physicsClientId=m)
-            elif not visible and entry[1] is not None:
+            elif not show and entry[1] is not None:
                 p.removeBody(entry[1], physicsClientId=m)
                 entry[1] = None
-            if entry[1] is not None:
-                state = p.getLinkState(self._arm, link, physicsClientId=src)
-                p.resetBasePositionAndOrientation(entry[1], state[4], state[5], physicsClientId=m)
+        shown = [link for link, show in zip(self._link_ids, visible) if show]
+        if shown:
+            for link, state in zip(shown, p.getLinkStates(self._arm, shown, physicsClientId=src)):
+                p.resetBasePositionAndOrientation(self._links[link][1], state[4], state[5], physicsClientId=m)
 
-    def _in_view(self, link: int) -> bool:
-        lo, hi = p.getAABB(self._arm, link, physicsClientId=self._src)
-        lo, hi = np.array(lo) - 0.01, np.array(hi) + 0.01  # a margin over the collision hull
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        px, front = self.camera.to_pixels(corners)
-        if not front.any():
-            return False
-        if not front.all():
-            return True  # straddles the camera plane: keep it
-        return not (px[:, 0].max() < 0 or px[:, 0].min() > self.camera.width
-                    or px[:, 1].max() < 0 or px[:, 1].min() > self.camera.height)
+    def _in_view(self) -> np.ndarray:
+        """Per arm link: may any of it show? (its collision AABB, with a margin, against the image)."""
+        boxes = np.array([p.getAABB(self._arm, link, physicsClientId=self._src) for link in self._link_ids])
+        lo, hi = boxes[:, 0] - 0.01, boxes[:, 1] + 0.01  # (links, 3): a margin over the collision hull
+        corners = np.stack([np.stack([(lo, hi)[i][:, 0], (lo, hi)[j][:, 1], (lo, hi)[k][:, 2]], axis=1)
+                            for i in (0, 1) for j in (0, 1) for k in (0, 1)], axis=1)  # (links, 8, 3)
+        px, front = self.camera.to_pixels(corners.reshape(-1, 3))
+        px, front = px.reshape(len(lo), 8, 2), front.reshape(len(lo), 8)
+        outside = ((px[:, :, 0].max(1) < 0) | (px[:, :, 0].min(1) > self.camera.width)
+                   | (px[:, :, 1].max(1) < 0) | (px[:, :, 1].min(1) > self.camera.height))
+        # behind the camera: hidden; straddling the camera plane: kept
+        return front.any(1) & (~front.all(1) | ~outside)
 
     def render(self) -> np.ndarray:
         self._sync()
         rgb, depth = _image(self._mirror, self.camera)
-        fg = depth < self._bg_depth  # empty pixels have depth 1.0, behind every background pixel
         out = self._bg_rgb.copy()
-        out[fg] = rgb[fg]
+        # empty pixels have depth 1.0, behind every background pixel
+        np.copyto(out, rgb, where=(depth < self._bg_depth)[:, :, None])
         return out
 
     def close(self) -> None:

@@ -1,8 +1,10 @@
-"""Video access with PyAV: demux-only probing (no pixels) and low-resolution grey decoding."""
+"""Video access with PyAV: probing without pixels (sample tables or demux) and low-resolution grey decoding."""
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Iterator
 
@@ -10,6 +12,7 @@ import numpy as np
 
 from ..errors import RejectError
 from ..schema import Reason
+from .mp4_index import MP4_SUFFIXES, read_mp4_track
 from .tables import STAGE
 
 
@@ -52,21 +55,41 @@ def _open(path: Path):
     return container
 
 
+def _index_pts(path: Path, stream) -> np.ndarray | None:
+    """PTS from an MP4/MOV's sample tables when they agree with what FFmpeg sees, else None."""
+    if path.suffix.lower() not in MP4_SUFFIXES:
+        return None
+    try:
+        track = read_mp4_track(path)
+    except (struct.error, ValueError, OSError):
+        return None  # malformed tables: the demux reports what is wrong
+    if track is None or stream.time_base != Fraction(1, track.timescale) or stream.frames != track.pts.size:
+        return None
+    past = track.first_sample_past_eof()
+    if past is not None:
+        raise RejectError(STAGE, str(path), f"packet {past}", Reason.CORRUPT_CONTAINER,
+                          f"truncated container: sample {past}'s data lies past the end of the file")
+    return track.pts
+
+
 def probe_video(path: Path) -> VideoInfo:
-    """Frame PTS from the packets alone (no decoding); container faults become rejects."""
+    """Frame PTS without decoding: from an MP4/MOV's sample tables, else from the demuxed packets;
+    container faults become rejects."""
     import av
 
     container = _open(path)
     try:
         stream = container.streams.video[0]
-        pts: list[int | None] = []
-        try:
-            pts.extend(packet.pts for packet in container.demux(stream))
-        except av.error.FFmpegError as exc:
-            raise RejectError(
-                STAGE, str(path), f"packet {len(pts)}", Reason.CORRUPT_CONTAINER, f"truncated or corrupt container: {exc}"
-            ) from None
-        arr = np.sort(np.asarray([p for p in pts if p is not None], dtype=np.int64))  # the flush packet has no PTS
+        arr = _index_pts(path, stream)
+        if arr is None:
+            pts: list[int | None] = []
+            try:
+                pts.extend(packet.pts for packet in container.demux(stream))
+            except av.error.FFmpegError as exc:
+                raise RejectError(STAGE, str(path), f"packet {len(pts)}", Reason.CORRUPT_CONTAINER,
+                                  f"truncated or corrupt container: {exc}") from None
+            arr = [p for p in pts if p is not None]  # the flush packet has no PTS
+        arr = np.sort(np.asarray(arr, dtype=np.int64))
         if not arr.size:
             raise RejectError(STAGE, str(path), "", Reason.NO_FRAMES, "video has zero frames")
         if np.any(np.diff(arr) == 0):

@@ -8,8 +8,9 @@ split and appending never moves an episode. Train episodes come first.
 
 Work: one task per store episode (run by the executor): read its steps, decode each camera
 once front to back (frames of overlapping segments are decoded once and shared), resize, and
-feed every output episode's sink (LeRobot: one encoded mp4 piece per episode and camera; RLDS: one
-serialized episode record, so the costly work runs in the workers for both). The
+feed every output episode's sink (LeRobot: encoded mp4 pieces, one per camera and lane of
+episodes that do not overlap; RLDS: one serialized episode record, so the costly work runs in the
+workers for both). The
 parent consumes the results in plan order, so the output is the same for any ``--workers``.
 
 Files: everything happens in ``.<out>.partial/`` beside the output; finished store episodes
@@ -129,7 +130,8 @@ class EpisodeSink(Protocol):
     def add_frame(self, camera: str, rgb: np.ndarray) -> None: ...
 
     def finish(self, episode: PublishedEpisode) -> dict[str, Any]:
-        """Close and return picklable artifacts (e.g. encoded piece paths) for the writer. `episode`
+        """Close and return picklable artifacts for the writer; files it made are listed under
+        "pieces" as {name: {"path": ...}} (a resume checks they still exist). `episode`
         holds everything but the artifacts, for formats that serialize whole episodes in the worker."""
 
     def abort(self) -> None: ...
@@ -169,7 +171,9 @@ class DatasetFormat(Protocol):
 
     name: str
 
-    def sink(self, job: Job, work_dir: Path, key: str) -> EpisodeSink: ...
+    def sinks(self, job: Job, work_dir: Path, episodes: tuple[PlannedEpisode, ...]) -> list[EpisodeSink]:
+        """One sink per episode of a store episode (in plan order), made together so that a format
+        may share work between them."""
 
     def is_dataset(self, path: Path) -> bool: ...
 
@@ -181,37 +185,77 @@ class DatasetFormat(Protocol):
         """Write the whole dataset into `root` (a temporary folder); returns summary counts."""
 
 
-class _LeRobotSink:
-    def __init__(self, job: Job, work_dir: Path, key: str):
-        self.job, self.dir = job, work_dir
-        self.name = hashlib.blake2b(key.encode(), digest_size=10).hexdigest()
-        self.videos: dict[str, lr.EpisodeVideo] = {}
+def lanes(episodes: tuple[PlannedEpisode, ...]) -> list[int]:
+    """Lane of each episode (plan order): episodes in one lane do not share a step, so their frames
+    arrive one episode after the other and one encoder per lane and camera can take them all."""
+    ends: list[tuple[int, int]] = []  # per lane: (run, last step) of its latest episode
+    out = []
+    for p in episodes:
+        lane = next((i for i, end in enumerate(ends) if end < (p.run, p.first_step)), len(ends))
+        if lane == len(ends):
+            ends.append((p.run, p.last_step))
+        else:
+            ends[lane] = (p.run, p.last_step)
+        out.append(lane)
+    return out
 
-    def add_frame(self, camera: str, rgb: np.ndarray) -> None:
-        if camera not in self.videos:
+
+class _Lane:
+    """The open pieces (one per camera) of one lane, and where each of its episodes starts in them."""
+
+    def __init__(self, job: Job, work_dir: Path, name: str):
+        self.job, self.dir, self.name = job, work_dir, name
+        self.pieces: dict[str, lr.VideoPiece] = {}
+        self.current: dict[str, str] = {}  # camera -> key of the episode being encoded
+        self.starts: dict[tuple[str, str], int] = {}  # (episode key, camera) -> first frame in the piece
+
+    def add_frame(self, key: str, camera: str, rgb: np.ndarray) -> None:
+        piece = self.pieces.get(camera)
+        if piece is None:
             path = self.dir / camera / f"{self.name}.mp4"
-            self.videos[camera] = lr.EpisodeVideo(path, self.job.fps, self.job.width, self.job.height, self.job.codec)
-        self.videos[camera].add(rgb)
+            piece = self.pieces[camera] = lr.VideoPiece(path, self.job.fps, self.job.width, self.job.height,
+                                                        self.job.codec)
+        if self.current.get(camera) != key:
+            self.current[camera] = key
+            self.starts[(key, camera)] = piece.start_episode()
+        piece.add(rgb)
 
-    def finish(self, episode: PublishedEpisode) -> dict[str, Any]:
-        for v in self.videos.values():
-            v.close()
-        return {"pieces": {cam: str(v.path) for cam, v in self.videos.items()}}
+    def spans(self, key: str) -> dict[str, dict[str, Any]]:
+        for piece in self.pieces.values():  # every frame is in by the time an episode finishes
+            piece.close()
+        return {cam: {"path": str(piece.path), "start": self.starts[(key, cam)]}
+                for cam, piece in self.pieces.items() if (key, cam) in self.starts}
 
     def abort(self) -> None:
-        for v in self.videos.values():
+        for piece in self.pieces.values():
             try:
-                v.close()
+                piece.close()
             except Exception:  # the piece is deleted anyway
                 pass
-            v.path.unlink(missing_ok=True)
+            piece.path.unlink(missing_ok=True)
+
+
+class _LeRobotSink:
+    def __init__(self, lane: _Lane, key: str):
+        self.lane, self.key = lane, key
+
+    def add_frame(self, camera: str, rgb: np.ndarray) -> None:
+        self.lane.add_frame(self.key, camera, rgb)
+
+    def finish(self, episode: PublishedEpisode) -> dict[str, Any]:
+        return {"pieces": self.lane.spans(self.key)}
+
+    def abort(self) -> None:
+        self.lane.abort()
 
 
 class LeRobotFormat:
     name = "lerobot"
 
-    def sink(self, job: Job, work_dir: Path, key: str) -> EpisodeSink:
-        return _LeRobotSink(job, work_dir, key)
+    def sinks(self, job: Job, work_dir: Path, episodes: tuple[PlannedEpisode, ...]) -> list[EpisodeSink]:
+        lane_of = lanes(episodes)
+        shared = [_Lane(job, work_dir, f"lane{i:03d}") for i in range(max(lane_of, default=-1) + 1)]
+        return [_LeRobotSink(shared[i], p.key) for i, p in zip(lane_of, episodes)]
 
     def is_dataset(self, path: Path) -> bool:
         return lr.is_lerobot_dataset(path)
@@ -252,7 +296,8 @@ class LeRobotFormat:
         for ep in episodes:
             cols = {f.lerobot: ep.vectors[f.store] for f in schema.VECTOR_FEATURES}
             cols.update({schema.lerobot_extra_key(c): ep.vectors[f"extra.{c}"] for c in job.extras})
-            videos = {schema.lerobot_image_key(c): Path(p) for c, p in ep.artifacts["pieces"].items()}
+            videos = {schema.lerobot_image_key(c): lr.VideoSpan(Path(v["path"]), v["start"])
+                      for c, v in ep.artifacts["pieces"].items()}
             hists = {schema.lerobot_image_key(c): h for c, h in ep.image_hists.items()}
             index = writer.add(lr.EpisodeData(ep.planned.task, ep.length, cols, videos, hists, ep.sidecar))
             splits[ep.planned.split].append(index)
@@ -332,8 +377,8 @@ def publish_source(task: SourceTask) -> SourceResult:
     done = task.work_dir / "result.pkl"
     if done.exists():
         prev: SourceResult = pickle.loads(done.read_bytes())
-        if prev.fingerprint == task.fingerprint and all(Path(p).exists() for e in prev.episodes
-                                                         for p in e.artifacts.get("pieces", {}).values()):
+        if prev.fingerprint == task.fingerprint and all(Path(v["path"]).exists() for e in prev.episodes
+                                                         for v in e.artifacts.get("pieces", {}).values()):
             prev.resumed = True
             return prev
     if task.work_dir.exists():
@@ -380,7 +425,7 @@ def _publish_source(task: SourceTask) -> SourceResult:
             raise RejectError(STAGE, steps_file, "", Reason.MISSING_COLUMN, f"no frames of camera {cam!r}")
     vectors_all = {f.store: _vec(steps, f.store) for f in schema.VECTOR_FEATURES}
     vectors_all.update({f"extra.{c}": _vec(steps, f"extra.{c}") for c in job.extras})
-    sinks = [task.format.sink(job, task.work_dir, p.key) for p in task.episodes]
+    sinks = task.format.sinks(job, task.work_dir, task.episodes)
     hists = [{cam: np.zeros((3, 256), np.int64) for cam in job.cameras} for _ in task.episodes]
     resize = Resize(job.width, job.height, job.interpolation)
     decoded = 0

@@ -4,8 +4,12 @@ Motion energy is the share of pixels of a small grey image whose frame-to-frame 
 a few grey levels (plain mean differences drown in compression noise). A difference is placed at
 the midpoint of its two frames' (fitted) receive times and skipped when it spans a dropped frame.
 A frame received at r shows the scene at r - latency, so energy(m) correlates best with
-speed(m - latency). Confidence comes from the spread of the lag over separate blocks of the episode (its
-standard error), since peak height or prominence does not predict the error.
+speed(m - latency). What is correlated is how both change (their smoothed time derivatives), not
+their levels: how much image motion a given speed makes varies with where the arm is in view and
+with blocks that slide on after a push, and level correlation lets the loudest stretches pull the
+lag (up to ~20 ms off on simulated play), while starts and stops line up whatever the gain.
+Confidence comes from the spread of the lag over separate blocks of the episode (its standard
+error), since peak height or prominence does not predict the error.
 """
 
 from __future__ import annotations
@@ -104,6 +108,17 @@ def smooth(x: np.ndarray, width: int) -> np.ndarray:
     return np.convolve(x, np.ones(width) / width, mode="same") if width > 1 and x.size > width else x
 
 
+def _no_estimate() -> LatencyEstimate:
+    empty = np.zeros(0)
+    return LatencyEstimate(float("nan"), float("inf"), float("inf"), False, 0, empty, empty)
+
+
+def rate_of_change(t_ns: np.ndarray, x: np.ndarray, smooth_s: float) -> np.ndarray:
+    """d/dt of `x` after a centred box of about `smooth_s` (odd width in samples)."""
+    width = max(1, int(round(smooth_s / (np.median(np.diff(t_ns)) / 1e9)))) | 1
+    return np.gradient(smooth(x, width), t_ns / 1e9)
+
+
 def estimate_latency(
     motion: MotionEnergy,
     robot_t_ns: np.ndarray,
@@ -112,14 +127,16 @@ def estimate_latency(
     cfg: LatencyEstimationConfig,
 ) -> LatencyEstimate:
     s_t, speed = effector_speed(robot_t_ns, effector, frame_period_s)
-    energy = smooth(motion.energy, 3)
     m_t = motion.time_ns
+    if m_t.size < 20 or s_t.size < 20:
+        return _no_estimate()
+    speed = rate_of_change(s_t, speed, cfg.change_smooth_s)
+    energy = rate_of_change(m_t, smooth(motion.energy, 3), cfg.change_smooth_s)
     lo, hi = int(cfg.min_s * 1e9), int(cfg.max_s * 1e9)
     inside = (m_t - hi >= s_t[0]) & (m_t - lo <= s_t[-1])
     m_t, energy = m_t[inside], energy[inside]
     if m_t.size < 20 or np.std(energy) == 0 or np.std(speed) == 0:
-        empty = np.zeros(0)
-        return LatencyEstimate(float("nan"), float("inf"), float("inf"), False, 0, empty, empty)
+        return _no_estimate()
     lag, coarse, curve = _best_lag(m_t, energy, s_t, speed, lo, hi)
 
     # Confidence: lag per block; blocks where the arm barely moves say nothing and are skipped.
