@@ -1,8 +1,8 @@
-"""Small shared helpers for the benchmark scripts: timing, tables, the final JSON line."""
+"""Small shared helpers for the benchmark scripts: timing and tables (each script prints its own
+final JSON line: figures, "target" and "met")."""
 
 from __future__ import annotations
 
-import json
 import time
 from contextlib import contextmanager
 from typing import Any, Iterator
@@ -23,8 +23,3 @@ def print_table(title: str, rows: list[tuple[Any, ...]], header: tuple[str, ...]
         print("  " + "  ".join(c.ljust(w) for c, w in zip(row, widths)))
         if i == 0:
             print("  " + "  ".join("-" * w for w in widths))
-
-
-def summary_line(bench: str, *, target: Any, met: bool, **figures: Any) -> None:
-    """The one JSON line every benchmark ends with: its figures, its target and whether it was met."""
-    print(json.dumps({"bench": bench, **figures, "target": target, "met": bool(met)}))

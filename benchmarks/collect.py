@@ -8,6 +8,7 @@ camera size. The figure of merit is the 2-worker speed-up at 320x180 (a ratio; t
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 import tempfile
@@ -16,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import print_table, summary_line  # noqa: E402
+from _common import print_table  # noqa: E402
 
 from ltdata.executor import LocalExecutor  # noqa: E402
 from ltdata.sim.collect import CollectConfig, collect  # noqa: E402
@@ -54,9 +55,9 @@ def main() -> None:
     small, large = speed[((320, 180), 2)] / speed[((320, 180), 1)], speed[((640, 360), 2)] / speed[((640, 360), 1)]
     size_cost = speed[((320, 180), 1)] / speed[((640, 360), 1)]
     print(f"\n2-worker speed-up: {small:.2f}x at 320x180, {large:.2f}x at 640x360; 640x360 costs {size_cost:.2f}x")
-    summary_line("collect", speedup_2_workers=round(small, 3), speedup_2_workers_640=round(large, 3),
-                 cost_640_vs_320=round(size_cost, 3), sim_min_per_wall_min_1w=round(speed[((320, 180), 1)], 3),
-                 target=TARGET_SPEEDUP, met=small >= TARGET_SPEEDUP)
+    print(json.dumps({"bench": "collect", "speedup_2_workers": round(small, 3), "speedup_2_workers_640": round(large, 3),
+                      "cost_640_vs_320": round(size_cost, 3), "sim_min_per_wall_min_1w": round(speed[((320, 180), 1)], 3),
+                      "target": TARGET_SPEEDUP, "met": bool(small >= TARGET_SPEEDUP)}))
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table, summary_line, timed  # noqa: E402
+from _common import print_table, timed  # noqa: E402
 
 from ltdata.config import apply_overrides, load_pipeline  # noqa: E402
 from ltdata.sources.synthetic import Truth, generate_corpus  # noqa: E402
@@ -184,14 +184,15 @@ def main() -> None:
         ("figure", "value", "target"),
     )
     met = r_plain <= 2.0 and r_auto <= 1.5 and max_err <= 10 and fallback_share <= 0.15 and match >= 1.0 and rss4 <= 1.2 * rss1
-    summary_line(
-        "ingest", episodes=n, duration_s=dur, ratio_vs_demux=round(r_plain, 3), ratio_auto_vs_decode=round(r_auto, 3),
-        max_latency_err_ms=round(max_err, 3), fallback_share=round(fallback_share, 3), frame_match=round(match, 6),
-        episodes_per_s=round(n / t["plain"], 2), rss_1x_mib=round(rss1), rss_4x_mib=round(rss4),
-        target={"ratio_vs_demux": 2.0, "ratio_auto_vs_decode": 1.5, "max_latency_err_ms": 10, "fallback_share": 0.15,
-                "frame_match": 1.0, "rss_ratio": 1.2},
-        met=bool(met),
-    )
+    print(json.dumps({
+        "bench": "ingest", "episodes": n, "duration_s": dur, "ratio_vs_demux": round(r_plain, 3),
+        "ratio_auto_vs_decode": round(r_auto, 3), "max_latency_err_ms": round(max_err, 3),
+        "fallback_share": round(fallback_share, 3), "frame_match": round(match, 6),
+        "episodes_per_s": round(n / t["plain"], 2), "rss_1x_mib": round(rss1), "rss_4x_mib": round(rss4),
+        "target": {"ratio_vs_demux": 2.0, "ratio_auto_vs_decode": 1.5, "max_latency_err_ms": 10, "fallback_share": 0.15,
+                   "frame_match": 1.0, "rss_ratio": 1.2},
+        "met": bool(met),
+    }))
 
 
 if __name__ == "__main__":

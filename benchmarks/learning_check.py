@@ -12,11 +12,12 @@ ends with one JSON line (target: the trained policy beats random on every family
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table, summary_line  # noqa: E402
+from _common import print_table  # noqa: E402
 
 FAMILIES = ("block2block", "block2absolutelocation")  # both are behaviours of the scripted play
 
@@ -69,15 +70,16 @@ def main() -> None:
 
 
 def evaluate_and_report(args: argparse.Namespace, checkpoint: Path, run_dir: Path) -> None:
-    import json
-
     from ltdata.sim.evaluate import EvalConfig, evaluate
 
     meta = json.loads((checkpoint / "policy.json").read_text())
     metrics = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    train_loss = next((r["train_loss"] for r in reversed(metrics) if "train_loss" in r and r["step"] <= meta["step"]), None)
-    val_loss = next((r["val_loss"] for r in reversed(metrics) if "val_loss" in r and r["step"] <= meta["step"]), None)
-    rate = next((r["samples_per_s"] for r in reversed(metrics) if "samples_per_s" in r and r["step"] <= meta["step"]), None)
+
+    def at_checkpoint(key: str, digits: int) -> float | None:
+        """The last logged `key` up to the checkpoint's step, rounded."""
+        value = next((r[key] for r in reversed(metrics) if key in r and r["step"] <= meta["step"]), None)
+        return None if value is None else round(value, digits)
+
     rows, success = [], {}
     for name, policy in (("random", "random"), ("oracle", "oracle"), ("lava", str(checkpoint))):
         rep = evaluate(EvalConfig(policy=policy, families=FAMILIES, episodes=args.episodes, max_steps=100,
@@ -93,11 +95,11 @@ def evaluate_and_report(args: argparse.Namespace, checkpoint: Path, run_dir: Pat
             print(f"in-training eval at step {r['step']}: " + ", ".join(f"{f} {v:.0%}" for f, v in r["sim_success"].items()))
     print(f"learning curve with in-simulator success: {run_dir / 'learning_curve.png'}")
     beats = all(success[("lava", f)] > success[("random", f)] for f in FAMILIES)
-    summary_line("learning_check", minutes=args.minutes, steps=meta["step"], samples_per_s=None if rate is None else round(rate, 1),
-                 train_loss=None if train_loss is None else round(train_loss, 4),
-                 val_loss=None if val_loss is None else round(val_loss, 4),
-                 success={f"{p}/{f}": round(v, 3) for (p, f), v in success.items()},
-                 target="lava success > random on every family", met=bool(beats))
+    print(json.dumps({"bench": "learning_check", "minutes": args.minutes, "steps": meta["step"],
+                      "samples_per_s": at_checkpoint("samples_per_s", 1), "train_loss": at_checkpoint("train_loss", 4),
+                      "val_loss": at_checkpoint("val_loss", 4),
+                      "success": {f"{p}/{f}": round(v, 3) for (p, f), v in success.items()},
+                      "target": "lava success > random on every family", "met": bool(beats)}))
 
 
 if __name__ == "__main__":

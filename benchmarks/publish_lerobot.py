@@ -16,6 +16,7 @@ Targets: ltdata (1 worker) <= 1.3x the floor, and >= 4x faster than the LeRobot 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import sys
@@ -26,7 +27,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table, summary_line, timed  # noqa: E402
+from _common import print_table, timed  # noqa: E402
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("SVT_LOG", "1")
@@ -207,10 +208,10 @@ def main() -> None:
     vs_floor = t["ltdata"] / t["floor"]
     speedup = t["lerobot"] / t["ltdata"]
     print(f"\nltdata / floor = {vs_floor:.2f}x (target <= 1.3x); LeRobot path / ltdata = {speedup:.2f}x (target >= 4x)")
-    summary_line("publish_lerobot", ltdata_vs_floor=round(vs_floor, 3), speedup_vs_lerobot=round(speedup, 2),
-                 frames_per_s=round(frames / t["ltdata"], 1), psnr_db=round(psnr["ltdata"], 1),
-                 target="ltdata_vs_floor <= 1.3 and speedup_vs_lerobot >= 4",
-                 met=bool(vs_floor <= 1.3 and speedup >= 4))
+    print(json.dumps({"bench": "publish_lerobot", "ltdata_vs_floor": round(vs_floor, 3), "speedup_vs_lerobot": round(speedup, 2),
+                      "frames_per_s": round(frames / t["ltdata"], 1), "psnr_db": round(psnr["ltdata"], 1),
+                      "target": "ltdata_vs_floor <= 1.3 and speedup_vs_lerobot >= 4",
+                      "met": bool(vs_floor <= 1.3 and speedup >= 4)}))
 
 
 if __name__ == "__main__":

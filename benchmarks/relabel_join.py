@@ -30,7 +30,7 @@ import pyarrow.csv as pcsv
 import pyarrow.parquet as pq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table, summary_line  # noqa: E402
+from _common import print_table  # noqa: E402
 
 from ltdata.config import Pipeline  # noqa: E402
 from ltdata.labels.synthetic import BLOCKS, VERBS  # noqa: E402
@@ -238,9 +238,10 @@ def main() -> None:
     walls = ", ".join(f"{r['wall_s']:.2f}" for r in runs)
     print(f"  files recorded: {len(meta['files'])}; all-batch runs: {walls} s; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    summary_line("relabel_join", labels_per_s=round(rate), labels_per_cpu_s=round(n_labels / full["cpu_s"]), peak_mb=round(full["peak_mb"]),
-                 incremental_s=round(incr["wall_s"], 2), index_ms_per_episode=round(cold_ms, 2),
-                 index_ms_per_ingested_episode=round(ingested_ms, 2), vs_per_row=round(rate / naive, 1), target=TARGET, met=rate >= TARGET)
+    print(json.dumps({"bench": "relabel_join", "labels_per_s": round(rate), "labels_per_cpu_s": round(n_labels / full["cpu_s"]),
+                      "peak_mb": round(full["peak_mb"]), "incremental_s": round(incr["wall_s"], 2),
+                      "index_ms_per_episode": round(cold_ms, 2), "index_ms_per_ingested_episode": round(ingested_ms, 2),
+                      "vs_per_row": round(rate / naive, 1), "target": TARGET, "met": bool(rate >= TARGET)}))
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ Instructions arrive at random moments at ~3.3 Hz (the paper's "new language at >
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table, summary_line  # noqa: E402
+from _common import print_table  # noqa: E402
 
 from ltdata.robot.runner import EventLog, RobotRunner, Session  # noqa: E402
 from ltdata.robot.sim_arm import SimArm, SimConfig, SimWorld  # noqa: E402
@@ -83,11 +84,12 @@ def main() -> None:
     two = rows[1]
     tick_ms = 1000 / RATE_HZ
     met = two["tick_p99_ms"] <= 20.0 and two["i2a_p99_ms"] <= tick_ms
-    summary_line("runner", tick_p99_ms_two_robots=round(two["tick_p99_ms"], 2),
-                 instruction_to_action_p99_ms_two_robots=round(two["i2a_p99_ms"], 1),
-                 camera_to_action_p50_ms_two_robots=round(two["c2a_p50_ms"], 1),
-                 tick_p99_ratio_two_vs_one=round(two["tick_p99_ms"] / max(rows[0]["tick_p99_ms"], 1e-3), 2),
-                 target="tick p99 <= 20 ms and instruction-to-action p99 <= 200 ms (one tick), two robots", met=bool(met))
+    print(json.dumps({"bench": "runner", "tick_p99_ms_two_robots": round(two["tick_p99_ms"], 2),
+                      "instruction_to_action_p99_ms_two_robots": round(two["i2a_p99_ms"], 1),
+                      "camera_to_action_p50_ms_two_robots": round(two["c2a_p50_ms"], 1),
+                      "tick_p99_ratio_two_vs_one": round(two["tick_p99_ms"] / max(rows[0]["tick_p99_ms"], 1e-3), 2),
+                      "target": "tick p99 <= 20 ms and instruction-to-action p99 <= 200 ms (one tick), two robots",
+                      "met": bool(met)}))
 
 
 if __name__ == "__main__":

@@ -34,6 +34,11 @@ def user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+def parse_list(text: str) -> list[str]:
+    """A comma-separated option (e.g. task families) -> its non-empty, stripped items."""
+    return [item.strip() for item in text.split(",") if item.strip()]
+
+
 def parse_size(text: str, option: str) -> tuple[int, int]:
     """WIDTHxHEIGHT (the video convention, e.g. 320x180) -> (width, height); the one size syntax of every command."""
     try:

@@ -12,7 +12,7 @@ from rich.table import Table
 from ltdata.sim import constants as C
 from ltdata.store import atomic_write_json
 
-from .common import console, out, progress_bar, user_errors
+from .common import console, out, parse_list, progress_bar, user_errors
 
 
 @user_errors
@@ -36,7 +36,7 @@ def eval_command(
     from ltdata.sim.evaluate import EvalConfig, evaluate
     from ltdata.sim.tasks import conditions
 
-    fams = tuple(f.strip() for f in families.split(",") if f.strip())
+    fams = tuple(parse_list(families))
     if list_conditions:
         from ltdata.sim.env import block_pool
 

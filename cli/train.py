@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from .common import console, out, parse_size, progress_bar, user_errors
+from .common import console, out, parse_list, parse_size, progress_bar, user_errors
 
 
 @user_errors
@@ -51,7 +51,7 @@ def train_command(
     if eval_every is not None:
         cfg.sim_eval.every = eval_every
     if eval_families is not None:
-        cfg.sim_eval.families = [f.strip() for f in eval_families.split(",") if f.strip()]
+        cfg.sim_eval.families = parse_list(eval_families)
     if eval_episodes is not None:
         cfg.sim_eval.episodes = eval_episodes
     with progress_bar() as bar:

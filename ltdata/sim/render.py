@@ -12,6 +12,7 @@ view are dropped from the mirror, and the arm's meshes are drawn with nearby ver
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -116,6 +117,9 @@ class ReferenceRenderer:
         pass
 
 
+_BOX_CORNERS = np.array(list(itertools.product((False, True), repeat=3)))  # (8, 3): take hi (True) or lo per axis
+
+
 class FastRenderer:
     """Cached static background + a visual-only mirror of the moving bodies, composited by depth."""
 
@@ -193,8 +197,7 @@ class FastRenderer:
         """Per arm link: may any of it show? (its collision AABB, with a margin, against the image)."""
         boxes = np.array([p.getAABB(self._arm, link, physicsClientId=self._src) for link in self._link_ids])
         lo, hi = boxes[:, 0] - 0.01, boxes[:, 1] + 0.01  # (links, 3): a margin over the collision hull
-        corners = np.stack([np.stack([(lo, hi)[i][:, 0], (lo, hi)[j][:, 1], (lo, hi)[k][:, 2]], axis=1)
-                            for i in (0, 1) for j in (0, 1) for k in (0, 1)], axis=1)  # (links, 8, 3)
+        corners = np.where(_BOX_CORNERS[None], hi[:, None, :], lo[:, None, :])  # (links, 8, 3)
         px, front = self.camera.to_pixels(corners.reshape(-1, 3))
         px, front = px.reshape(len(lo), 8, 2), front.reshape(len(lo), 8)
         outside = ((px[:, :, 0].max(1) < 0) | (px[:, :, 0].min(1) > self.camera.width)

@@ -32,20 +32,30 @@ class Mp4Track:
         return int(past[0]) if past.size else None
 
 
+def _header(buf: bytes, pos: int, end: int) -> tuple[bytes, int, int] | None:
+    """(type, header length, box size) of the box at buf[pos:] whose container ends at `end`;
+    None when the header is cut off or its size is impossible."""
+    if pos + 8 > len(buf):
+        return None
+    size, kind = struct.unpack_from(">I4s", buf, pos)
+    head = 8
+    if size == 1:
+        if pos + 16 > len(buf):
+            return None
+        size, head = struct.unpack_from(">Q", buf, pos + 8)[0], 16
+    elif size == 0:
+        size = end - pos  # extends to the end of its container
+    return (kind, head, size) if size >= head else None
+
+
 def _boxes(buf: bytes, start: int, end: int):
     """(type, payload start, payload end) of the boxes in buf[start:end]."""
     pos = start
     while pos + 8 <= end:
-        size, kind = struct.unpack_from(">I4s", buf, pos)
-        head = 8
-        if size == 1:
-            if pos + 16 > end:
-                return
-            size, head = struct.unpack_from(">Q", buf, pos + 8)[0], 16
-        elif size == 0:
-            size = end - pos
-        if size < head or pos + size > end:
+        box = _header(buf, pos, end)
+        if box is None or pos + box[2] > end:
             return
+        kind, head, size = box
         yield kind, pos + head, pos + size
         pos += size
 
@@ -58,22 +68,15 @@ def _moov(path: Path) -> bytes | None:
         pos = 0
         while pos + 8 <= size:
             f.seek(pos)
-            head = f.read(16)
-            if len(head) < 8:
+            box = _header(f.read(16), 0, size - pos)
+            if box is None:
                 return None
-            box, kind = struct.unpack_from(">I4s", head)
-            hlen = 8
-            if box == 1 and len(head) == 16:
-                box, hlen = struct.unpack_from(">Q", head, 8)[0], 16
-            elif box == 0:
-                box = size - pos
-            if box < hlen:
-                return None
+            kind, _, length = box
             if kind == b"moov":
                 f.seek(pos)
-                data = f.read(box)
-                return data if len(data) == box else None
-            pos += box
+                data = f.read(length)
+                return data if len(data) == length else None
+            pos += length
     return None
 
 

@@ -206,7 +206,6 @@ class _Lane:
     def __init__(self, job: Job, work_dir: Path, name: str):
         self.job, self.dir, self.name = job, work_dir, name
         self.pieces: dict[str, lr.VideoPiece] = {}
-        self.current: dict[str, str] = {}  # camera -> key of the episode being encoded
         self.starts: dict[tuple[str, str], int] = {}  # (episode key, camera) -> first frame in the piece
 
     def add_frame(self, key: str, camera: str, rgb: np.ndarray) -> None:
@@ -215,8 +214,7 @@ class _Lane:
             path = self.dir / camera / f"{self.name}.mp4"
             piece = self.pieces[camera] = lr.VideoPiece(path, self.job.fps, self.job.width, self.job.height,
                                                         self.job.codec)
-        if self.current.get(camera) != key:
-            self.current[camera] = key
+        if (key, camera) not in self.starts:  # the lane's episodes arrive one after the other
             self.starts[(key, camera)] = piece.start_episode()
         piece.add(rgb)
 

@@ -67,14 +67,16 @@ def motion_energy(video: Path, pts: np.ndarray, clock_ns: np.ndarray, slots: np.
     return MotionEnergy(np.asarray(times, np.int64), np.asarray(energy, np.float64))
 
 
+def box_width(t_ns: np.ndarray, seconds: float) -> int:
+    """Samples of a centred box about `seconds` long: odd, since an even box shifts the signal by half a sample."""
+    return max(1, int(round(seconds / (np.median(np.diff(t_ns)) / 1e9)))) | 1
+
+
 def effector_speed(t_ns: np.ndarray, xy: np.ndarray, smooth_s: float) -> tuple[np.ndarray, np.ndarray]:
     dt = np.diff(t_ns).astype(np.float64) / 1e9
     speed = np.linalg.norm(np.diff(xy, axis=0), axis=1) / dt
     mid = t_ns[:-1] + np.diff(t_ns) // 2
-    width = max(1, int(round(smooth_s / np.median(dt)))) | 1  # odd: an even box shifts the signal by half a sample
-    if width > 1:
-        speed = np.convolve(speed, np.ones(width) / width, mode="same")
-    return mid, speed
+    return mid, smooth(speed, box_width(t_ns, smooth_s))
 
 
 def _corr_curve(m_t: np.ndarray, energy: np.ndarray, s_t: np.ndarray, speed: np.ndarray, lags_ns: np.ndarray) -> np.ndarray:
@@ -114,9 +116,8 @@ def _no_estimate() -> LatencyEstimate:
 
 
 def rate_of_change(t_ns: np.ndarray, x: np.ndarray, smooth_s: float) -> np.ndarray:
-    """d/dt of `x` after a centred box of about `smooth_s` (odd width in samples)."""
-    width = max(1, int(round(smooth_s / (np.median(np.diff(t_ns)) / 1e9)))) | 1
-    return np.gradient(smooth(x, width), t_ns / 1e9)
+    """d/dt of `x` after a centred box of about `smooth_s`."""
+    return np.gradient(smooth(x, box_width(t_ns, smooth_s)), t_ns / 1e9)
 
 
 def estimate_latency(
