@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import functools
 import sys
 from collections import Counter
@@ -13,23 +14,50 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from ltdata.errors import LtdataError
+from ltdata.errors import EXIT_FAILURE, LtdataError
 from ltdata.schema import Reject
 
 console = Console(stderr=True)
 out = Console()
 
 
+_OS_REASONS = {
+    errno.ENOSPC: "no space left on the device",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EROFS: "the file system is read-only",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "operation not permitted",
+    errno.ENOTDIR: "a path component is a file, not a directory",
+    errno.EISDIR: "is a directory where a file was expected",
+    errno.EEXIST: "already exists",
+}
+
+
+def error_line(message: str) -> None:
+    """One clear line on stderr, never wrapped (soft wrap) so it reads and greps whole at any width."""
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
+
+
 def user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """Print LtdataErrors as one clear line (no traceback) and exit with status 2."""
+    """LtdataErrors and OS write failures as one line (no traceback), exiting with the error's code.
+
+    Exit codes: 0 ok, 1 failure (output not writable, `--strict` met a reject), 2 usage, 3 input rejected.
+    """
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
         except LtdataError as exc:
-            console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
-            raise typer.Exit(2) from None
+            error_line(str(exc))
+            raise typer.Exit(exc.exit_code) from None
+        except OSError as exc:
+            reason = _OS_REASONS.get(exc.errno or -1)
+            if reason is None:
+                raise
+            where = exc.filename or ""
+            error_line(f"{where}: {reason} ({exc.strerror})" if where else f"{reason} ({exc.strerror})")
+            raise typer.Exit(EXIT_FAILURE) from None
 
     return wrapper
 

@@ -28,7 +28,7 @@ import pyarrow.parquet as pq
 
 from .. import schema
 from ..config import Pipeline, RldsImportConfig
-from ..errors import LtdataError, RejectError
+from ..errors import LtdataError, RejectError, StrictError
 from ..formats import rlds
 from ..labels.text import clean_text
 from ..schema import NS_PER_S, Reason, Reject
@@ -377,7 +377,7 @@ def import_rlds(rlds_dir: str | Path, out: str | Path, pipeline: Pipeline, *, st
                 rejects.append(Reject(STAGE, str(ds_dir), f"{split}[{index}] {eid}" + (f" {r.record}" if r.record else ""),
                                       r.reason, r.message))
                 if strict:
-                    raise LtdataError(f"--strict: {rejects[-1]}") from None
+                    raise StrictError(f"--strict: {rejects[-1]}") from None
                 if progress:
                     progress(read, total)
                 continue

@@ -24,7 +24,7 @@ import pyarrow as pa
 
 from .. import schema
 from ..config import Pipeline
-from ..errors import LtdataError, RejectError
+from ..errors import LtdataError, RejectError, StrictError
 from ..executor import Executor, LocalExecutor
 from ..labels.timeline import write_episode_timeline
 from ..schema import NS_PER_S, Reason, Reject
@@ -485,7 +485,7 @@ def ingest(
     dirs, problems = discover_episodes(raw_dir)
     rejects: list[Reject] = [p.reject for p in problems]
     if strict and rejects:
-        raise LtdataError(f"--strict: {rejects[0]}")
+        raise StrictError(f"--strict: {rejects[0]}")
 
     auto = pipeline.camera_latency() is None
     latencies: dict[str, dict[str, LatencyChoice]] = {}  # by raw episode directory
@@ -517,7 +517,7 @@ def ingest(
         seen_dirs.setdefault(key, rec.get("raw_dir", ""))
         records[rec["key"]] = rec
         if strict and rec["rejects"]:
-            raise LtdataError(f"--strict: {Reject(**rec['rejects'][0])}")
+            raise StrictError(f"--strict: {Reject(**rec['rejects'][0])}")
         if progress:
             progress("sync", 1, rec.get("duration_s", 0.0) / 3600.0)
 

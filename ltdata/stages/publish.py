@@ -36,7 +36,7 @@ import pyarrow.parquet as pq
 
 from .. import schema
 from ..config import Pipeline
-from ..errors import LtdataError, RejectError
+from ..errors import LtdataError, RejectError, StrictError
 from ..executor import Executor, LocalExecutor
 from ..formats import lerobot as lr
 from ..formats import rlds as rlds_format
@@ -550,7 +550,7 @@ def publish(
     elif out.exists() and any(out.iterdir()) and not format_.is_dataset(out):
         raise LtdataError(f"{out}: exists and is not a {fmt} dataset; refusing to replace it")
     if strict and rejects:
-        raise LtdataError(f"--strict: {rejects[0]}")
+        raise StrictError(f"--strict: {rejects[0]}")
 
     sources = sorted({p.source for p in planned}, key=lambda e: (split_of(e, cfg.validation_share) != "train", e))
     job = _job(store, pipeline, sources)
@@ -592,7 +592,7 @@ def publish(
         for i, res in enumerate(results):
             rejects.extend(res.rejects)
             if strict and res.rejects:
-                raise LtdataError(f"--strict: {res.rejects[0]}")
+                raise StrictError(f"--strict: {res.rejects[0]}")
             stats["resumed"] += res.resumed
             stats["new"] += len(res.episodes)
             if progress:

@@ -26,7 +26,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ..config import LabelsConfig
-from ..errors import LtdataError
+from ..errors import LtdataError, StrictError
 from ..labels.readers import LABEL_INPUT_SCHEMA, STAGE, read_label_file
 from ..labels.text import clean_encoded, cleaning_spec
 from ..labels.timeline import Timelines, load_index
@@ -485,7 +485,7 @@ def relabel_join(
     else:
         new_pieces = LABEL_ENCODED.empty_table()
     if strict and rejects:
-        raise LtdataError(f"--strict: {rejects[0]}" + (f" (and {len(rejects) - 1} more)" if len(rejects) > 1 else ""))
+        raise StrictError(f"--strict: {rejects[0]}" + (f" (and {len(rejects) - 1} more)" if len(rejects) > 1 else ""))
 
     all_pieces = sort_pieces(pa.concat_tables([kept_pieces, new_pieces]).combine_chunks())
     segments = merge_encoded(all_pieces)
