@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from .common import console, user_errors
+from .common import console, out, user_errors
 from .eval import eval_command
 from .ingest import ingest_command
 from .train import train_command
@@ -22,6 +22,24 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from ltdata import __version__
+
+        out.print(f"ltdata {__version__}", highlight=False)
+        raise typer.Exit(0)
+
+
+@app.callback()
+def main_options(
+    version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                 help="Print the ltdata version and exit."),
+) -> None:
+    """Raw robot teleoperation logs -> language-conditioned training data (Language-Table recipe)."""
+
+
 app.command("ingest")(ingest_command)
 app.command("train")(train_command)
 app.command("eval")(eval_command)
@@ -57,7 +75,7 @@ def pipelines_command() -> None:
     from ltdata.config import bundled_pipeline_dir, bundled_pipelines
 
     for name in bundled_pipelines():
-        console.print(f"{name}  ({bundled_pipeline_dir() / (name + '.toml')})", highlight=False)
+        out.print(f"{name}  ({bundled_pipeline_dir() / (name + '.toml')})", highlight=False, soft_wrap=True)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Creates .venv with the exact dev/CI environment (pins: requirements/dev.txt) and installs ltdata
-# into it (editable). Safe to re-run. Needs Python 3.11 and, for torchcodec, FFmpeg 5.1 shared libs.
+# into it (editable). Safe to re-run. Needs Python 3.11; installs FFmpeg's shared libraries (for torchcodec) with apt when missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -9,11 +9,26 @@ if [ -z "$PY" ]; then
   if command -v python3.11 >/dev/null 2>&1; then PY=python3.11; else PY=python3; fi
 fi
 
-FFMPEG_LIBS="libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8"
-if command -v dpkg >/dev/null 2>&1 && ! dpkg -s $FFMPEG_LIBS >/dev/null 2>&1; then
+# torchcodec (LeRobot's video decoder) loads FFmpeg's shared libraries at run time. Take whichever
+# major version the distribution ships (Debian 12: libavcodec59 ..., Debian 13 / Ubuntu 24.04: 61/60 ...)
+# instead of hard-coding one release's package names.
+FFMPEG_STEMS="libavcodec libavformat libavutil libswscale libswresample libavdevice libavfilter"
+ffmpeg_missing() {
+  for stem in $FFMPEG_STEMS; do
+    ldconfig -p 2>/dev/null | grep -q "${stem}\.so\." || return 0
+  done
+  return 1
+}
+if ffmpeg_missing && command -v apt-get >/dev/null 2>&1; then
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $FFMPEG_LIBS >/dev/null
+  PKGS=""
+  for stem in $FFMPEG_STEMS; do
+    PKGS="$PKGS $(apt-cache pkgnames "$stem" | grep -E "^${stem}[0-9]+$" | sort -V | tail -1)"
+  done
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $PKGS >/dev/null
+elif ffmpeg_missing; then
+  echo "warning: FFmpeg shared libraries not found and no apt-get; install FFmpeg (libavcodec etc.) for torchcodec" >&2
 fi
 
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
