@@ -1,19 +1,25 @@
 """`ltdata.load(path)`: one object for notebooks over an ltdata store or a LeRobot v3.0 dataset.
 
-    >>> ds = ltdata.load("out/store")          # or a published dataset folder
+    >>> ds = ltdata.load("demo_out/store")     # or a published dataset folder
     >>> ds.kind, len(ds), ds.fps, ds.cameras
     >>> ep = ds[0]; ep.instruction, ep.length
     >>> ep.columns["observation.state"]        # (length, 2) numpy
-    >>> ep.frames("main")[10]                  # decoded on access (HxWx3 uint8)
+    >>> ep.frames("rgb")[10]                   # decoded on access (HxWx3 uint8)
+    >>> ds.to_pandas()                         # one row per step, vectors split into components
+    >>> ds.torch()                             # a torch Dataset of steps (LeRobot-style dicts)
 
 Episodes are the unit: for a store, one per labeled segment when segments exist, else one per
 synced run; for a LeRobot dataset, its episodes. Frames are lazy: nothing is decoded until
 indexed. Column names are LeRobot's in both cases (``schema`` maps them), so code written
-against one works on the other.
+against one works on the other. In a notebook, datasets and episodes show as a table with a
+thumbnail strip; their plain reprs stay one line.
 """
 
 from __future__ import annotations
 
+import base64
+import html
+import io
 import sys
 import types
 from dataclasses import dataclass
@@ -24,30 +30,43 @@ import numpy as np
 import pyarrow as pa
 
 from . import schema
-from .errors import LtdataError
+from .errors import InputError, LtdataError
 from .formats import lerobot as lr
 from .frames import Resize, read_frames
 from .store import Store
 
+THUMBNAILS = 6  # frames in an episode's thumbnail strip
+HTML_ROWS = 20  # episodes listed in a dataset's table
+
 
 class LazyFrames(Sequence[np.ndarray]):
-    """A sequence of frames decoded on access: ``frames[i]``, ``frames[a:b]`` or ``frames.all()``."""
+    """Frames decoded on access: ``frames[i]``, ``frames[a:b]`` (clamped like a list slice) or ``frames.all()``."""
 
-    def __init__(self, n: int, fetch: Callable[[list[int]], np.ndarray]):
-        self._n, self._fetch = n, fetch
+    def __init__(self, n: int, fetch: Callable[[list[int]], np.ndarray], shape: tuple[int, int, int] | None = None):
+        self._n, self._fetch, self.shape = n, fetch, shape
 
     def __len__(self) -> int:
         return self._n
 
     def __getitem__(self, i):  # type: ignore[override]
         if isinstance(i, slice):
-            return self._fetch(list(range(*i.indices(self._n))))
+            return self.take(list(range(*i.indices(self._n))))
         if not -self._n <= i < self._n:
-            raise IndexError(i)
+            raise IndexError(f"frame {i} of an episode with {self._n} frames")
         return self._fetch([i % self._n])[0]
 
+    def take(self, ks: list[int]) -> np.ndarray:
+        """Frames at the given indices, in the order asked ((0, H, W, 3) for none)."""
+        if ks:
+            return self._fetch(ks)
+        return np.zeros((0, *(self.shape or (0, 0, 3))), np.uint8)
+
     def all(self) -> np.ndarray:
-        return self._fetch(list(range(self._n)))
+        return self.take(list(range(self._n)))
+
+    def __repr__(self) -> str:
+        size = "x".join(map(str, self.shape)) if self.shape else "?"
+        return f"<LazyFrames {self._n} frames of {size} uint8, decoded on access>"
 
 
 @dataclass
@@ -66,21 +85,52 @@ class Episode:
         return list(self._frames)
 
     def frames(self, camera: str | None = None) -> LazyFrames:
+        if not self._frames:
+            raise LtdataError(f"episode {self.index} has no camera (no video or image feature)")
         camera = camera or self.cameras[0]
         if camera not in self._frames:
             raise LtdataError(f"no camera {camera!r}; this episode has {self.cameras}")
         return self._frames[camera]()
 
+    def to_pandas(self):
+        """The episode's steps as a DataFrame: frame_index, instruction and one column per vector component."""
+        import pandas as pd
+
+        cols: dict[str, Any] = {"episode_index": np.full(self.length, self.index), "frame_index": np.arange(self.length),
+                                "instruction": [self.instruction] * self.length}
+        for key, values in self.columns.items():
+            if values.ndim == 1:
+                cols[key] = values
+            else:
+                for j in range(values.shape[1]):
+                    cols[f"{key}[{j}]"] = values[:, j]
+        return pd.DataFrame(cols)
+
+    def __repr__(self) -> str:
+        return f"<Episode {self.index}: {self.instruction!r:.60} {self.length} steps, cameras {self.cameras}>"
+
+    def _repr_html_(self) -> str:
+        rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{v.shape}</td><td>{v.dtype}</td></tr>"
+                       for k, v in self.columns.items())
+        strip = ""
+        if self._frames and self.length:
+            frames = self.frames()
+            ks = sorted(set(np.linspace(0, self.length - 1, min(THUMBNAILS, self.length)).round().astype(int).tolist()))
+            strip = "".join(_img_tag(f, 120) for f in frames.take(ks))
+        return (f"<div><b>episode {self.index}</b>: {html.escape(self.instruction) or '<i>(no instruction)</i>'} "
+                f"&middot; {self.length} steps &middot; cameras {html.escape(str(self.cameras))}"
+                f"<div>{strip}</div><table><tr><th>column</th><th>shape</th><th>dtype</th></tr>{rows}</table></div>")
+
 
 class Dataset(Sequence[Episode]):
     """What :func:`load` returns: ``kind`` ("store" | "lerobot"), ``fps``, ``cameras``,
-    ``instructions`` (one per episode), and the episodes by index or iteration."""
+    ``instructions`` and ``lengths`` (one per episode), and the episodes by index or iteration."""
 
     def __init__(self, kind: str, path: Path, fps: float, cameras: list[str], episodes: list[Callable[[], Episode]],
-                 instructions: list[str]):
+                 instructions: list[str], lengths: list[int]):
         self.kind, self.path, self.fps, self.cameras = kind, path, fps, cameras
         self._episodes = episodes
-        self.instructions = instructions
+        self.instructions, self.lengths = instructions, lengths
 
     def __len__(self) -> int:
         return len(self._episodes)
@@ -93,9 +143,49 @@ class Dataset(Sequence[Episode]):
     def __iter__(self) -> Iterator[Episode]:
         return (make() for make in self._episodes)
 
+    @property
+    def n_steps(self) -> int:
+        return sum(self.lengths)
+
+    def to_pandas(self):
+        """Every step of every episode as one DataFrame (see :meth:`Episode.to_pandas`)."""
+        import pandas as pd
+
+        return pd.concat([ep.to_pandas() for ep in self], ignore_index=True) if len(self) else pd.DataFrame()
+
+    def torch(self, camera: str | None = None, *, images: bool = True):
+        """A ``torch.utils.data.Dataset`` of steps (see :class:`ltdata.load_torch.StepDataset`)."""
+        from .load_torch import StepDataset
+
+        return StepDataset(self, camera=camera, images=images)
+
     def __repr__(self) -> str:
-        return (f"<ltdata {self.kind} {self.path}: {len(self)} episodes, {len(set(self.instructions))} instructions, "
-                f"{self.fps:g} Hz, cameras {self.cameras}>")
+        return (f"<ltdata {self.kind} {self.path}: {len(self)} episodes, {self.n_steps} steps, "
+                f"{len(set(self.instructions))} instructions, {self.fps:g} Hz, cameras {self.cameras}>")
+
+    def _repr_html_(self) -> str:
+        rows = []
+        for i in range(min(len(self), HTML_ROWS)):
+            thumb = ""
+            if self.cameras and self.lengths[i] and i < THUMBNAILS:
+                thumb = _img_tag(self[i].frames()[0], 80)
+            rows.append(f"<tr><td>{i}</td><td>{thumb}</td><td>{html.escape(self.instructions[i])}</td>"
+                        f"<td>{self.lengths[i]}</td></tr>")
+        more = f"<p>... and {len(self) - HTML_ROWS} more episodes</p>" if len(self) > HTML_ROWS else ""
+        return (f"<div><b>ltdata {self.kind}</b> {html.escape(str(self.path))}: {len(self)} episodes, "
+                f"{self.n_steps} steps, {len(set(self.instructions))} instructions, {self.fps:g} Hz, "
+                f"cameras {html.escape(str(self.cameras))}<table><tr><th>#</th><th>first frame</th>"
+                f"<th>instruction</th><th>steps</th></tr>{''.join(rows)}</table>{more}</div>")
+
+
+def _img_tag(rgb: np.ndarray, height: int) -> str:
+    from PIL import Image
+
+    img = Image.fromarray(rgb)
+    img.thumbnail((height * 4, height))
+    buf = io.BytesIO()
+    img.save(buf, format="JPEG", quality=80)
+    return f'<img style="margin:1px" src="data:image/jpeg;base64,{base64.b64encode(buf.getvalue()).decode()}"/>'
 
 
 def load(path: str | Path, *, image_size: tuple[int, int] | None = None) -> Dataset:
@@ -109,7 +199,7 @@ def load(path: str | Path, *, image_size: tuple[int, int] | None = None) -> Data
         return _load_store(Store.open(path), image_size)
     if lr.is_lerobot_dataset(path):
         return _load_lerobot(path)
-    raise LtdataError(f"{path}: neither an ltdata store (store.json) nor a LeRobot v3.0 dataset (meta/info.json)")
+    raise InputError(f"{path}: neither an ltdata store (store.json) nor a LeRobot v3.0 dataset (meta/info.json)")
 
 
 def _load_store(store: Store, image_size: tuple[int, int] | None) -> Dataset:
@@ -141,7 +231,8 @@ def _load_store(store: Store, image_size: tuple[int, int] | None) -> Dataset:
 
                 def lazy(idx=idx, cam=cam) -> LazyFrames:
                     src, table = store.frame_source(eid, cam), store.frames(eid, cam)
-                    return LazyFrames(len(idx), lambda ks: read_frames(src, table, idx[ks], resize))
+                    shape = (height, width, 3) if width and height else (src.height, src.width, 3)
+                    return LazyFrames(len(idx), lambda ks: read_frames(src, table, idx[ks], resize), shape)
 
                 frames[cam] = lazy
             return Episode(i, text, len(sel), cols, {"episode_id": eid, "run": run, "first_step": a, "last_step": b}, frames)
@@ -149,7 +240,22 @@ def _load_store(store: Store, image_size: tuple[int, int] | None) -> Dataset:
         return build
 
     return Dataset("store", store.root, info.control_rate_hz, cameras, [make(i) for i in range(len(items))],
-                   [it[4] for it in items])
+                   [it[4] for it in items], [it[3] - it[2] + 1 for it in items])
+
+
+def _camera_name(key: str) -> str:
+    prefix = schema.lerobot_image_key("")
+    return key[len(prefix):] if key.startswith(prefix) else key
+
+
+def _hwc(feature: dict[str, Any]) -> tuple[int, int, int] | None:
+    """LeRobot image/video shape as (H, W, C), whichever order info.json names."""
+    shape, names = feature.get("shape"), feature.get("names") or []
+    if not shape or len(shape) != 3:
+        return None
+    if list(names[:1]) == ["channels"] or shape[0] == 3 and shape[2] != 3:
+        return int(shape[1]), int(shape[2]), int(shape[0])
+    return int(shape[0]), int(shape[1]), int(shape[2])
 
 
 def _load_lerobot(root: Path) -> Dataset:
@@ -158,10 +264,10 @@ def _load_lerobot(root: Path) -> Dataset:
     eps = lr.read_episodes(root).to_pylist()
     data = lr.read_data(root)
     order = np.argsort(data.column("index").to_numpy(), kind="stable")
-    video_keys = [k for k, v in info["features"].items() if v["dtype"] == "video"]
-    prefix = schema.lerobot_image_key("")
-    cameras = [k[len(prefix):] if k.startswith(prefix) else k for k in video_keys]
-    value_keys = [k for k, v in info["features"].items() if v["dtype"] not in ("video", "image")]
+    feats = info["features"]
+    image_keys = [k for k, v in feats.items() if v["dtype"] in ("video", "image")]
+    cameras = [_camera_name(k) for k in image_keys]
+    value_keys = [k for k, v in feats.items() if v["dtype"] not in ("video", "image", "string")]
 
     def make(row: dict[str, Any]) -> Callable[[], Episode]:
         def build() -> Episode:
@@ -172,23 +278,40 @@ def _load_lerobot(root: Path) -> Dataset:
                 col = part.column(k)
                 nested = pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type)
                 cols[k] = np.stack(col.to_numpy(zero_copy_only=False)) if nested else col.to_numpy()
-            frames = {}
-            for cam, key in zip(cameras, video_keys):
-                path = root / lr.VIDEO_PATH.format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
-                                                   file_index=row[f"videos/{key}/file_index"])
-                t0 = row[f"videos/{key}/from_timestamp"]
-
-                def lazy(path=path, t0=t0) -> LazyFrames:
-                    return LazyFrames(row["length"], lambda ks: np.stack(
-                        _frames_at(path, [t0 + k / fps for k in ks])))
-
-                frames[cam] = lazy
+            frames = {cam: _lerobot_frames(root, row, key, feats[key], part, fps) for cam, key in zip(cameras, image_keys)}
             return Episode(row["episode_index"], row["tasks"][0] if row["tasks"] else "", row["length"], cols,
                            {k: v for k, v in row.items() if not k.startswith("stats/")}, frames)
 
         return build
 
-    return Dataset("lerobot", root, fps, cameras, [make(r) for r in eps], [r["tasks"][0] if r["tasks"] else "" for r in eps])
+    return Dataset("lerobot", root, fps, cameras, [make(r) for r in eps],
+                   [r["tasks"][0] if r["tasks"] else "" for r in eps], [int(r["length"]) for r in eps])
+
+
+def _lerobot_frames(root: Path, row: dict[str, Any], key: str, feature: dict[str, Any], part: pa.Table,
+                    fps: float) -> Callable[[], LazyFrames]:
+    """Frames of one camera of one episode: video features by timestamp, image features from their bytes."""
+    shape = _hwc(feature)
+    if feature["dtype"] == "image":
+        cells = part.column(key).to_pylist()
+        return lambda: LazyFrames(row["length"], lambda ks: np.stack([_decode_image(root, cells[k], key) for k in ks]),
+                                  shape)
+    path = root / lr.VIDEO_PATH.format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
+                                       file_index=row[f"videos/{key}/file_index"])
+    t0 = row[f"videos/{key}/from_timestamp"]
+    return lambda: LazyFrames(row["length"], lambda ks: np.stack(_frames_at(path, [t0 + k / fps for k in ks])), shape)
+
+
+def _decode_image(root: Path, cell: Any, key: str) -> np.ndarray:
+    """One `image` feature cell (the datasets Image struct: bytes, or a path relative to the dataset)."""
+    from PIL import Image
+
+    data = cell.get("bytes") if isinstance(cell, dict) else cell
+    if data is None and isinstance(cell, dict) and cell.get("path"):
+        data = (root / cell["path"]).read_bytes()
+    if not data:
+        raise InputError(f"{root}: {key}: an image cell has neither bytes nor a readable path")
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
 
 
 def _frames_at(path: Path, times: list[float]) -> list[np.ndarray]:
