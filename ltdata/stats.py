@@ -107,13 +107,11 @@ def compute_stats(store: Store) -> DataStats:
 
 def stats_png(store: Store, path: Path) -> Path:
     """Histograms of demonstration lengths (s) and instruction lengths (words)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: never touches the caller's backend (notebooks)
 
     seg = store.segments()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig = Figure(figsize=(10, 3.6))
+    axes = fig.subplots(1, 2)
     if seg is not None and seg.num_rows:
         secs = seg.column("n_steps").to_numpy() / store.control_rate_hz
         words = pc.list_value_length(pc.utf8_split_whitespace(seg.column("instruction"))).to_numpy(zero_copy_only=False)
@@ -127,7 +125,6 @@ def stats_png(store: Store, path: Path) -> Path:
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 

@@ -104,3 +104,23 @@ def test_an_episode_without_a_camera_says_so(tmp_path):
     ep = ltdata.load(tmp_path / "nocam")[0]
     with pytest.raises(LtdataError, match="no camera"):
         ep.frames()
+
+
+def test_library_plots_leave_the_callers_matplotlib_backend_alone(store, tmp_path):
+    """A notebook's inline backend must survive ltdata's own pictures (stats, learning curve, sync QA)."""
+    import matplotlib
+
+    from ltdata.policy.train import plot_learning_curve
+    from ltdata.stats import stats_png
+
+    before = matplotlib.get_backend()
+    matplotlib.use("pdf")  # stands in for the notebook's inline backend: anything but Agg
+    try:
+        stats_png(store, tmp_path / "stats.png")
+        plot_learning_curve([{"step": 1, "train_loss": 1.0}, {"step": 2, "train_loss": 0.5, "val_loss": 0.7}],
+                            tmp_path / "curve.png")
+        assert matplotlib.get_backend() == "pdf"
+        assert (tmp_path / "stats.png").read_bytes()[:4] == b"\x89PNG"
+        assert (tmp_path / "curve.png").read_bytes()[:4] == b"\x89PNG"
+    finally:
+        matplotlib.use(before)

@@ -286,14 +286,11 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path) -> None:
     """Train and validation MSE against step, log scale; simulator success per family below it."""
     import io
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: never touches the caller's backend (notebooks)
 
     sim_rows = [r for r in rows if "sim_success" in r]
-    fig, axes = plt.subplots(2 if sim_rows else 1, 1, figsize=(6, 6 if sim_rows else 3.5), dpi=100, sharex=True,
-                             squeeze=False)
+    fig = Figure(figsize=(6, 6 if sim_rows else 3.5), dpi=100)
+    axes = fig.subplots(2 if sim_rows else 1, 1, sharex=True, squeeze=False)
     ax = axes[0, 0]
     for key, style in (("train_loss", "-"), ("val_loss", "o-")):
         pts = [(r["step"], r[key]) for r in rows if key in r and np.isfinite(r[key])]
@@ -317,7 +314,6 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path) -> None:
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
-    plt.close(fig)
     atomic_write_bytes(path, buf.getvalue())
 
 

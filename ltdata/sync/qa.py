@@ -12,14 +12,12 @@ from .align import Aligned
 
 def sync_qa_png(path: Path, episode_id: str, aligned: Aligned, latencies: dict[str, Any], curves: dict[str, Any] | None,
                 frame_period_ms: float) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: never touches the caller's backend (notebooks)
 
     cams = list(aligned.offset_ns)
     with_curve = bool(curves) and any(curves.get(c, {}).get("lags_s") for c in cams)
-    fig, axes = plt.subplots(1, 2 if with_curve else 1, figsize=(10 if with_curve else 5.5, 3.4), squeeze=False)
+    fig = Figure(figsize=(10 if with_curve else 5.5, 3.4))
+    axes = fig.subplots(1, 2 if with_curve else 1, squeeze=False)
     ax = axes[0, 0]
     all_ms = np.concatenate([aligned.offset_ns[c] for c in cams]) / 1e6 if cams else np.zeros(1)
     bins = np.linspace(min(0.0, all_ms.min()), max(frame_period_ms, all_ms.max()), 41)
@@ -49,4 +47,3 @@ def sync_qa_png(path: Path, episode_id: str, aligned: Aligned, latencies: dict[s
         ax.set_title("camera latency")
     fig.tight_layout()
     fig.savefig(path, dpi=80, metadata={"Software": None})
-    plt.close(fig)
