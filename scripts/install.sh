@@ -1,8 +1,18 @@
 #!/usr/bin/env bash
 # Creates .venv with the exact dev/CI environment (pins: requirements/dev.txt) and installs ltdata
 # into it (editable). Safe to re-run. Needs Python 3.11; installs FFmpeg's shared libraries (for torchcodec) with apt when missing.
+# `--tests` also makes what only the test suite needs: a Python 3.12 venv with the newest stock LeRobot
+# (.venv-lerobot-newest, pins: requirements/lerobot-newest.txt) for the interop tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+WITH_TESTS=0
+for arg in "$@"; do
+  case "$arg" in
+    --tests) WITH_TESTS=1 ;;
+    *) echo "usage: $0 [--tests]" >&2; exit 2 ;;
+  esac
+done
 
 PY="${PYTHON:-}"
 if [ -z "$PY" ]; then
@@ -38,3 +48,17 @@ fi
 .venv/bin/pip install -q --no-deps lerobot==0.4.4
 .venv/bin/pip install -q --no-deps -e .
 echo "ltdata installed in .venv ($(.venv/bin/python --version))"
+
+if [ "$WITH_TESTS" = 1 ]; then
+  PY312=""
+  if python3.12 --version >/dev/null 2>&1; then PY312="$(command -v python3.12)"; fi
+  [ -n "$PY312" ] || PY312="$(ls -d "$HOME"/.pyenv/versions/3.12*/bin/python3.12 2>/dev/null | sort -V | tail -1 || true)"
+  if [ -n "$PY312" ]; then
+    [ -x .venv-lerobot-newest/bin/python ] || "$PY312" -m venv .venv-lerobot-newest
+    .venv-lerobot-newest/bin/pip install -q --upgrade pip
+    .venv-lerobot-newest/bin/pip install -q -r requirements/lerobot-newest.txt
+    echo "newest stock LeRobot in .venv-lerobot-newest ($(.venv-lerobot-newest/bin/python --version))"
+  else
+    echo "warning: no Python 3.12: the newest-LeRobot interop tests will be skipped" >&2
+  fi
+fi
