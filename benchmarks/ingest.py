@@ -1,11 +1,18 @@
-"""Ingest speed, latency accuracy, frame choice and memory on a fixed generated corpus.
+"""Ingest speed, camera-latency accuracy and confidence, frame clock and frame choice, on two generated corpora.
 
-Side by side in one run, one worker, the same decoder threading on both sides:
-  plain ingest (configured latency, no pixels)   vs  PyAV merely demuxing the same videos   (target <= 2x)
-  ingest --camera-latency auto                   vs  a bare PyAV decode loop of the videos  (target <= 1.5x)
-plus max |latency error| over confident episodes (<= 10 ms), fallback share (<= 15 %), ticks whose frame
-matches the truth (100 %; within 2 ms of a capture boundary +-1 frame counts), episodes/s, and peak RSS
-of a fresh process for 1x and 4x the corpus (RSS(4x) <= 1.2 x RSS(1x)).
+Rows, each side by side in one run, one worker, the same decoder threading on both sides:
+  realstyle  episodes an independent recorder wrote (tests/support/realstyle.py: sensor noise on the
+             measured effector, first-order arm lag, capture and receive jitter, drops, still spells,
+             partial clock overlap, libx264 B-frames, moov first or last): 20 x 60 s with latency
+             uniform in 0-300 ms, each its own camera, plus 10 x 30 s of one camera sharing 80 ms
+  synthetic  ltdata's own synthetic generator (ltdata/sources/synthetic.py): 20 x 60 s, 0-300 ms
+
+For each: plain ingest (configured latency, no pixels) vs PyAV merely demuxing the same videos (<= 2x),
+ingest --camera-latency auto vs a bare PyAV decode loop (<= 1.5x), latency errors against the truth,
+confidence and calibration (|error| <= 3 x stated standard error on every episode), the aggregate of a
+camera whose episodes share one latency (within 5 ms), ticks whose frame matches the truth (100 %,
++-1 within 2 ms of a capture boundary), slot numbering of the frame clock (0 errors), and peak RSS of
+a fresh process for 1x and 4x a slice of the corpus (<= 1.2x).
 
     python benchmarks/ingest.py [--quick] [--workdir bench_out/ingest]
 """
@@ -17,47 +24,64 @@ import json
 import shutil
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT / "benchmarks"), str(ROOT)]
 from _common import print_table, timed  # noqa: E402
 
-from ltdata.config import apply_overrides, load_pipeline  # noqa: E402
-from ltdata.sources.synthetic import Truth, generate_corpus  # noqa: E402
-from ltdata.stages.ingest import ingest  # noqa: E402
+from ltdata.config import Pipeline, apply_overrides, load_pipeline  # noqa: E402
+from ltdata.sources.synthetic import generate_corpus  # noqa: E402
+from ltdata.stages.ingest import LATENCY_DIR, aggregate_latency, ingest  # noqa: E402
 from ltdata.store import Store  # noqa: E402
+from tests.support.realstyle import PIPELINE_OVERRIDES, write_corpus  # noqa: E402
+
+SHARED_LATENCY_S = 0.08
 
 
-def corpus(workdir: Path, n: int, duration: float) -> Path:
-    raw = workdir / f"raw_{n}x{int(duration)}s"
-    done = raw / ".complete"
-    if not done.exists():
+@dataclass(frozen=True)
+class Corpus:
+    name: str
+    raw: Path
+    pipeline: Pipeline
+    camera: str
+    main: str  # episode-id prefix of the 0-300 ms episodes
+    shared: str  # episode-id prefix of the one-latency camera ("" = none)
+
+
+def _cached(raw: Path, make) -> Path:
+    if not (raw / ".complete").exists():
         shutil.rmtree(raw, ignore_errors=True)
-        print(f"generating corpus: {n} episodes x {duration:g} s, 640x360 30 Hz H.264 1 Mbit/s (cached in {raw}) ...", flush=True)
-        generate_corpus(raw, n, seed=2024, latency_range=(0.0, 0.3), duration_s=duration, width=640, height=360,
-                        bit_rate=1_000_000, jitter_s=0.005, drop_rate=0.02, still_share=0.25)
-        done.touch()
+        print(f"generating {raw.name} (cached for later runs) ...", flush=True)
+        make(raw)
+        (raw / ".complete").touch()
     return raw
 
 
-def replicate(raw: Path, times: int, out: Path) -> Path:
-    """`times` copies of the corpus under new episode ids (media symlinked) for the memory check."""
-    if out.exists():
-        return out
-    for k in range(times):
-        for ep in sorted(p for p in raw.iterdir() if p.is_dir()):
-            dst = out / f"{ep.name}_r{k}"
-            dst.mkdir(parents=True)
-            for f in ep.iterdir():
-                if f.name == "manifest.json":
-                    m = json.loads(f.read_text())
-                    m["episode_id"] = dst.name
-                    (dst / f.name).write_text(json.dumps(m))
-                else:
-                    (dst / f.name).symlink_to(f.resolve())
-    return out
+def realstyle(workdir: Path, quick: bool) -> Corpus:
+    n, dur, n_sh, dur_sh = (3, 15.0, 3, 15.0) if quick else (20, 60.0, 10, 30.0)
+
+    def make(raw: Path) -> None:
+        write_corpus(raw, n, seed=2025, latency_range=(0.0, 0.3), prefix="rs", duration_s=dur)
+        write_corpus(raw, n_sh, seed=2026, latency_range=(SHARED_LATENCY_S,) * 2, prefix="sh", robot_ids=["arm-shared"],
+                     duration_s=dur_sh)
+
+    raw = _cached(workdir / f"realstyle_{n}x{dur:g}s_{n_sh}x{dur_sh:g}s", make)
+    return Corpus("realstyle", raw, apply_overrides(load_pipeline("language_table_real"), PIPELINE_OVERRIDES), "cam0", "rs", "sh")
+
+
+def synthetic(workdir: Path, quick: bool) -> Corpus:
+    n, dur = (3, 15.0) if quick else (20, 60.0)
+
+    def make(raw: Path) -> None:
+        generate_corpus(raw, n, seed=2024, latency_range=(0.0, 0.3), duration_s=dur, width=640, height=360,
+                        bit_rate=1_000_000, jitter_s=0.005, drop_rate=0.02, still_share=0.25)
+
+    raw = _cached(workdir / f"synthetic_{n}x{dur:g}s", make)
+    return Corpus("synthetic", raw, load_pipeline("language_table_real"), "main", "ep", "")
 
 
 def read_all(videos: list[Path], decode: bool) -> int:
@@ -73,29 +97,126 @@ def read_all(videos: list[Path], decode: bool) -> int:
     return n
 
 
-def frame_match_share(store: Store, raw: Path) -> float:
+def timings(c: Corpus, workdir: Path, rounds: int) -> tuple[dict[str, float], Store]:
+    videos = sorted(c.raw.glob(f"*/{c.camera}.mp4"))
+    auto = apply_overrides(c.pipeline, {"camera.latency": "auto"})
+    t: dict[str, float] = {}
+    out = workdir / f"stores_{c.raw.name}"
+    read_all(videos[:1], decode=False), read_all(videos[:1], decode=True)  # page cache and imports warm for both
+    ingest(c.raw, out / "warm", c.pipeline, qa_plots=False)
+    rounds_t: dict[str, list[float]] = {"demux": [], "plain": []}
+    for _ in range(rounds):  # interleaved, medians: the machine is shared and noisy
+        with timed(t, "demux"):
+            read_all(videos, decode=False)
+        rounds_t["demux"].append(t["demux"])
+        shutil.rmtree(out / "plain", ignore_errors=True)
+        with timed(t, "plain"):
+            ingest(c.raw, out / "plain", c.pipeline, qa_plots=False)
+        rounds_t["plain"].append(t["plain"])
+    t["demux"], t["plain"] = (float(np.median(v)) for v in rounds_t.values())
+    with timed(t, "decode"):
+        read_all(videos, decode=True)
+    shutil.rmtree(out / "auto", ignore_errors=True)
+    with timed(t, "auto"):
+        ingest(c.raw, out / "auto", auto, qa_plots=False)
+    return t, Store.open(out / "auto")
+
+
+def _truth(raw: Path, eid: str) -> dict[str, np.ndarray]:
+    return dict(np.load(raw / eid / "truth.npz"))
+
+
+def frame_match(store: Store, c: Corpus, eids: list[str]) -> float:
+    """Share of ticks whose frame is the latest truly captured at or before it (+-1 within 2 ms of a capture)."""
     good = total = 0
-    for eid in store.episode_ids():
-        truth = Truth.load(raw / eid / "truth.npz")
+    for eid in eids:
+        cap = _truth(c.raw, eid)["capture_ns"]
         steps = store.steps(eid)
         ticks = steps["time_ns"].to_numpy()
-        picked = steps["main.frame_index"].to_numpy()
-        true_idx = np.searchsorted(truth.capture_ns, ticks, side="right") - 1
-        near = np.abs(truth.capture_ns[np.clip(true_idx, 0, None)] - ticks) < 2_000_000
-        near |= np.abs(truth.capture_ns[np.clip(true_idx + 1, 0, truth.capture_ns.size - 1)] - ticks) < 2_000_000
+        picked = steps[f"{c.camera}.frame_index"].to_numpy()
+        true_idx = np.searchsorted(cap, ticks, side="right") - 1
+        near = np.abs(cap[np.clip(true_idx, 0, None)] - ticks) < 2_000_000
+        near |= np.abs(cap[np.clip(true_idx + 1, 0, cap.size - 1)] - ticks) < 2_000_000
         ok = (picked == true_idx) | (near & (np.abs(picked - true_idx) <= 1))
         good += int(ok.sum())
         total += ok.size
     return good / max(total, 1)
 
 
-def rss_child(raw: Path, out: Path) -> float:
+def slot_errors(store: Store, c: Corpus, eid: str) -> int:
+    """Frames whose fitted slot differs from the true camera frame number (up to one constant)."""
+    truth = _truth(c.raw, eid)
+    if "slot" in truth:
+        true_slot = truth["slot"]
+    else:  # the synthetic camera captures on a perfect grid
+        cap = truth["capture_ns"]
+        true_slot = np.rint((cap - cap[0]) / np.median(np.diff(cap))).astype(np.int64)
+    d = store.frames(eid, c.camera)["slot"].to_numpy() - true_slot
+    return int(np.count_nonzero(d != np.bincount(d - d.min()).argmax() + d.min()))
+
+
+def latency_rows(store: Store, c: Corpus) -> list[dict]:
+    """Per episode: truth, the latency used and how, the own estimate and its stated standard error."""
+    rows = []
+    for r in store.episodes().to_pylist():
+        eid = r["episode_id"]
+        truth = float(_truth(c.raw, eid)["latency_s"])
+        own = json.loads((store.root / LATENCY_DIR / f"{eid}.json").read_text())["cameras"][c.camera]
+        rows.append({"episode": eid, "robot": r["robot_id"], "truth_ms": truth * 1e3, "used_ms": r["latency_s"] * 1e3,
+                     "method": r["latency_method"], "own_ms": None if own["latency_s"] is None else own["latency_s"] * 1e3,
+                     "stderr_ms": None if own["stderr_s"] is None else own["stderr_s"] * 1e3, "confident": own["confident"],
+                     "err_ms": (r["latency_s"] - truth) * 1e3})
+    return rows
+
+
+def figures(c: Corpus, t: dict[str, float], store: Store) -> tuple[dict, list[dict]]:
+    rows = latency_rows(store, c)
+    main = [r for r in rows if r["episode"].startswith(c.main)]
+    conf = [r for r in main if r["confident"]]
+    errs = np.array([abs(r["own_ms"] - r["truth_ms"]) for r in conf]) if conf else np.array([np.nan])
+    # calibration: every own estimate with a stated standard error, confident or not
+    ratios = [abs(r["own_ms"] - r["truth_ms"]) / r["stderr_ms"] for r in rows if r["stderr_ms"]]
+    f = {
+        "ratio_vs_demux": t["plain"] / t["demux"], "ratio_auto_vs_decode": t["auto"] / t["decode"],
+        "confident_share": len(conf) / max(len(main), 1), "median_err_ms": float(np.median(errs)),
+        "max_err_ms": float(np.max(errs)), "max_err_over_stderr": float(max(ratios, default=np.nan)),
+        "frame_match_confident": frame_match(store, c, [r["episode"] for r in conf]),
+        "frame_match_all": frame_match(store, c, [r["episode"] for r in rows]),
+        "slot_errors": sum(slot_errors(store, c, r["episode"]) for r in rows),
+        "episodes_per_s_plain": len(rows) / t["plain"],
+    }
+    if c.shared:
+        pool = [(r["own_ms"] / 1e3, r["stderr_ms"] / 1e3) for r in rows if r["episode"].startswith(c.shared) and r["confident"]]
+        f["aggregate_err_ms"] = abs(aggregate_latency(pool)[0] - SHARED_LATENCY_S) * 1e3 if pool else float("nan")
+    return f, rows
+
+
+def replicate(raw: Path, eids: list[str], times: int, out: Path) -> Path:
+    """`times` copies of some episodes under new ids (media symlinked) for the memory check."""
+    if out.exists():
+        return out
+    for k in range(times):
+        for eid in eids:
+            dst = out / f"{eid}_r{k}"
+            dst.mkdir(parents=True)
+            for f in (raw / eid).iterdir():
+                if f.name == "manifest.json":
+                    m = json.loads(f.read_text())
+                    m["episode_id"] = dst.name
+                    (dst / f.name).write_text(json.dumps(m))
+                else:
+                    (dst / f.name).symlink_to(f.resolve())
+    return out
+
+
+def rss_child(raw: Path, out: Path, overrides: dict) -> float:
     """Peak RSS (MiB) of a fresh process that ingests `raw` with latency auto."""
     code = (
         "import resource, sys, json\n"
+        f"sys.path.insert(0, {str(ROOT)!r})\n"
         "from ltdata.config import apply_overrides, load_pipeline\n"
         "from ltdata.stages.ingest import ingest\n"
-        "p = apply_overrides(load_pipeline('language_table_real'), {'camera.latency': 'auto'})\n"
+        f"p = apply_overrides(load_pipeline('language_table_real'), {{**{overrides!r}, 'camera.latency': 'auto'}})\n"
         f"ingest({str(raw)!r}, {str(out)!r}, p, qa_plots=False)\n"
         "print(json.dumps(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))\n"
     )
@@ -104,95 +225,64 @@ def rss_child(raw: Path, out: Path) -> float:
     return float(res.stdout.strip().splitlines()[-1])
 
 
+TARGETS = {"ratio_vs_demux": 2.0, "ratio_auto_vs_decode": 1.5, "confident_share": 0.9, "median_err_ms": 4.0, "max_err_ms": 10.0,
+           "max_err_over_stderr": 3.0, "aggregate_err_ms": 5.0, "frame_match_confident": 1.0, "slot_errors": 0, "rss_ratio": 1.2}
+AT_LEAST = {"confident_share", "frame_match_confident"}
+
+
+def met(name: str, value: float) -> bool:
+    target = TARGETS[name]
+    return bool(value >= target if name in AT_LEAST else value <= target)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="4 episodes x 20 s")
+    ap.add_argument("--quick", action="store_true", help="3 + 3 real-style and 3 synthetic episodes of 15 s")
     ap.add_argument("--workdir", type=Path, default=Path("bench_out/ingest"))
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of demux vs plain ingest (medians)")
     args = ap.parse_args()
-    n, dur = (4, 20.0) if args.quick else (20, 60.0)
-    raw = corpus(args.workdir, n, dur)
-    videos = sorted(raw.glob("*/main.mp4"))
-    truths = {p.name: Truth.load(p / "truth.npz") for p in sorted(raw.iterdir()) if p.is_dir()}
-    base = load_pipeline("language_table_real")
-    auto = apply_overrides(base, {"camera.latency": "auto"})
-    t: dict[str, float] = {}
+    corpora = [realstyle(args.workdir, args.quick), synthetic(args.workdir, args.quick)]
+    results: dict[str, dict] = {}
+    per_episode: dict[str, list[dict]] = {}
+    for c in corpora:
+        t, store = timings(c, args.workdir, args.rounds)
+        results[c.name], per_episode[c.name] = figures(c, t, store)
+        results[c.name].update({f"{k}_s": v for k, v in t.items()})
 
-    # warm the page cache and imports so neither side pays for them
-    read_all(videos[:1], decode=False), read_all(videos[:1], decode=True)
-    ingest(raw, args.workdir / "store_warm", base, qa_plots=False)
-    # plain ingest vs demux: interleaved rounds, medians (the machine is shared and noisy)
-    rounds: dict[str, list[float]] = {"demux": [], "plain": []}
-    for _ in range(args.rounds):
-        with timed(t, "demux"):
-            read_all(videos, decode=False)
-        rounds["demux"].append(t["demux"])
-        shutil.rmtree(args.workdir / "store_plain", ignore_errors=True)
-        with timed(t, "plain"):
-            ingest(raw, args.workdir / "store_plain", base, qa_plots=False)
-        rounds["plain"].append(t["plain"])
-    t["demux"], t["plain"] = (float(np.median(v)) for v in rounds.values())
-    shutil.rmtree(args.workdir / "store_plain_qa", ignore_errors=True)
-    with timed(t, "plain_qa"):
-        ingest(raw, args.workdir / "store_plain_qa", base, qa_plots=True)
-    with timed(t, "decode"):
-        read_all(videos, decode=True)
-    shutil.rmtree(args.workdir / "store_auto", ignore_errors=True)
-    with timed(t, "auto"):
-        ingest(raw, args.workdir / "store_auto", auto, qa_plots=False)
+    rs = corpora[0]
+    some = sorted(p.name for p in rs.raw.iterdir() if p.name.startswith(rs.main))[:5]
+    rss1 = rss_child(replicate(rs.raw, some, 1, args.workdir / "rss_x1"), args.workdir / "store_rss1", PIPELINE_OVERRIDES)
+    rss4 = rss_child(replicate(rs.raw, some, 4, args.workdir / "rss_x4"), args.workdir / "store_rss4", PIPELINE_OVERRIDES)
 
-    store = Store.open(args.workdir / "store_auto")
-    rows = store.episodes().to_pylist()
-    errors = {r["episode_id"]: abs(r["latency_s"] - truths[r["episode_id"]].latency_s) * 1e3 for r in rows}
-    confident = [r for r in rows if r["latency_method"] == "estimated"]
-    max_err = max((errors[r["episode_id"]] for r in confident), default=float("nan"))
-    fallback_share = 1 - len(confident) / len(rows)
-    match = frame_match_share(store, raw)
-
-    rss1 = rss_child(raw, args.workdir / "store_rss1")
-    raw4 = replicate(raw, 4, args.workdir / f"raw_{n}x{int(dur)}s_x4")
-    rss4 = rss_child(raw4, args.workdir / "store_rss4")
-
-    r_plain = t["plain"] / t["demux"]
-    r_auto = t["auto"] / t["decode"]
     print_table(
-        f"ingest: {n} episodes x {dur:g} s, 640x360 30 Hz H.264, one worker",
-        [
-            (f"PyAV demux only (median of {args.rounds})", f"{t['demux']:.2f}", "", ""),
-            (f"ltdata ingest (latency given, no QA PNG; median of {args.rounds})", f"{t['plain']:.2f}", f"{r_plain:.2f}x demux", "<= 2x"),
-            ("ltdata ingest (latency given, QA PNG)", f"{t['plain_qa']:.2f}", f"{t['plain_qa'] / t['demux']:.2f}x demux", ""),
-            ("PyAV decode loop", f"{t['decode']:.2f}", "", ""),
-            ("ltdata ingest --camera-latency auto", f"{t['auto']:.2f}", f"{r_auto:.2f}x decode", "<= 1.5x"),
-        ],
-        ("run", "seconds", "ratio", "target"),
+        "latency per episode (realstyle; own = the episode's own estimate, stderr as stated)",
+        [(r["episode"], f"{r['truth_ms']:.1f}", f"{r['own_ms']:.1f}" if r["own_ms"] is not None else "-",
+          f"{r['stderr_ms']:.2f}" if r["stderr_ms"] else "-", "yes" if r["confident"] else "no", r["method"],
+          f"{r['used_ms']:.1f}", f"{r['err_ms']:+.2f}") for r in per_episode["realstyle"]],
+        ("episode", "true ms", "own ms", "stderr ms", "confident", "method", "used ms", "used err ms"),
     )
-    print_table(
-        "latency estimation (per episode)",
-        [(eid, f"{truths[eid].latency_s * 1e3:.1f}", f"{r['latency_s'] * 1e3:.1f}", f"{errors[eid]:.2f}", r["latency_method"])
-         for eid, r in ((r["episode_id"], r) for r in rows)],
-        ("episode", "true ms", "used ms", "|err| ms", "method"),
-    )
-    print_table(
-        "summary",
-        [
-            ("max |latency error| (confident)", f"{max_err:.2f} ms", "<= 10 ms"),
-            ("fallback share", f"{fallback_share:.0%}", "<= 15 %"),
-            ("ticks with the true frame", f"{match:.4%}", "100 %"),
-            ("episodes/s (plain, auto)", f"{n / t['plain']:.1f}, {n / t['auto']:.1f}", ""),
-            ("peak RSS 1x / 4x (MiB)", f"{rss1:.0f} / {rss4:.0f} ({rss4 / rss1:.2f}x)", "<= 1.2x"),
-        ],
-        ("figure", "value", "target"),
-    )
-    met = r_plain <= 2.0 and r_auto <= 1.5 and max_err <= 10 and fallback_share <= 0.15 and match >= 1.0 and rss4 <= 1.2 * rss1
-    print(json.dumps({
-        "bench": "ingest", "episodes": n, "duration_s": dur, "ratio_vs_demux": round(r_plain, 3),
-        "ratio_auto_vs_decode": round(r_auto, 3), "max_latency_err_ms": round(max_err, 3),
-        "fallback_share": round(fallback_share, 3), "frame_match": round(match, 6),
-        "episodes_per_s": round(n / t["plain"], 2), "rss_1x_mib": round(rss1), "rss_4x_mib": round(rss4),
-        "target": {"ratio_vs_demux": 2.0, "ratio_auto_vs_decode": 1.5, "max_latency_err_ms": 10, "fallback_share": 0.15,
-                   "frame_match": 1.0, "rss_ratio": 1.2},
-        "met": bool(met),
-    }))
+    header = ("figure", "target", *results)
+    names = ["ratio_vs_demux", "ratio_auto_vs_decode", "confident_share", "median_err_ms", "max_err_ms", "max_err_over_stderr",
+             "aggregate_err_ms", "frame_match_confident", "frame_match_all", "slot_errors", "episodes_per_s_plain",
+             "demux_s", "plain_s", "decode_s", "auto_s"]
+    rows = []
+    for n in names:
+        target = TARGETS.get(n)
+        shown = "" if target is None else (f">= {target:g}" if n in AT_LEAST else f"<= {target:g}")
+        rows.append((n, shown, *(f"{results[c][n]:.4g}" if n in results[c] else "" for c in results)))
+    rows.append(("peak RSS 1x / 4x (MiB)", "<= 1.2x", f"{rss1:.0f} / {rss4:.0f} ({rss4 / rss1:.2f}x)", ""))
+    print_table(f"ingest, one worker{' (quick)' if args.quick else ''}", rows, header)
+
+    checks = {f"rs_{n}": met(n, results["realstyle"][n]) for n in TARGETS if n in results["realstyle"]}
+    for n in ("ratio_vs_demux", "ratio_auto_vs_decode", "max_err_ms", "frame_match_confident", "slot_errors"):
+        checks[f"syn_{n}"] = met(n, results["synthetic"][n])
+    checks["rss_ratio"] = met("rss_ratio", rss4 / rss1)
+    failed = sorted(k for k, ok in checks.items() if not ok)
+    print(f"\nnot met: {', '.join(failed)}" if failed else "\nevery target met")
+    figs = {f"{prefix}_{k}": round(v, 4) for prefix, c in (("rs", "realstyle"), ("syn", "synthetic"))
+            for k, v in results[c].items() if np.isfinite(v)}
+    print(json.dumps({"bench": "ingest", "quick": args.quick, **figs, "rss_1x_mib": round(rss1), "rss_4x_mib": round(rss4),
+                      "target": TARGETS, "met": not failed}))
 
 
 if __name__ == "__main__":

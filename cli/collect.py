@@ -9,8 +9,9 @@ from typing import Optional
 import typer
 
 from ltdata.errors import LtdataError
+from ltdata.extras import require_extra
 
-from .common import console, out, parse_size, progress_bar, user_errors
+from .common import console, counts_text, out, parse_size, progress_bar, user_errors
 
 SIM_ONLY = ("minutes", "episode_minutes", "size", "latency", "jitter", "drop_rate", "labels", "noisy_share", "block_set",
             "workers", "as_json")
@@ -44,7 +45,7 @@ def collect_sim(out_dir: Path, cfg, workers: int, as_json: bool) -> dict:
     console.print(
         f"[green]collected[/] {summary['episodes']} episode(s), {summary['sim_minutes']:g} sim min "
         f"(resumed {summary['resumed']}, {wall:.1f} s wall, {100 * summary['render_share']:.0f} % rendering): "
-        f"{summary['behaviours']} behaviours {summary['outcomes']}, {summary['labels']} labels -> {report.out}",
+        f"{summary['behaviours']} behaviours ({counts_text(summary['outcomes'])}), {summary['labels']} labels -> {report.out}",
         highlight=False)
     if total:
         console.print(f"success flags agree with the family rules on the stored states: {agree}/{total}", highlight=False)
@@ -99,6 +100,7 @@ def collect_command(
         return
     if ctx.args:
         raise LtdataError(f"unknown option(s) for --sim: {' '.join(ctx.args)}")
+    require_extra("pybullet", "sim", "ltdata collect --sim")
     from ltdata.sim.collect import CollectConfig
 
     w, h = parse_size(size, "--size")

@@ -14,7 +14,9 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from ltdata.config import Override, describe_overrides
 from ltdata.errors import EXIT_FAILURE, LtdataError
+from ltdata.extras import require_extra
 from ltdata.schema import Reject
 
 console = Console(stderr=True)
@@ -60,6 +62,25 @@ def user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
             raise typer.Exit(EXIT_FAILURE) from None
 
     return wrapper
+
+
+def print_overrides(overrides: list[Override]) -> None:
+    """Echo the overrides a run used (flags and --set), so a summary shows what changed from the pipeline."""
+    if overrides:
+        console.print(f"overrides: {describe_overrides(overrides)}", highlight=False, soft_wrap=True)
+
+
+def counts_text(counts: dict[str, int]) -> str:
+    """{'estimated': 1, 'aggregate': 2} -> '1 estimated, 2 aggregate' (no dict reprs in summaries)."""
+    return ", ".join(f"{n} {k}" for k, n in counts.items()) or "none"
+
+
+def require_policy_extras(command: str, policy: str, robots: list[str]) -> None:
+    """A checkpoint policy needs torch, a simulated robot pybullet: say so (with the pip line) before any work."""
+    if policy not in ("random", "oracle", "teleop"):
+        require_extra("torch", "train", f"{command} --policy CHECKPOINT")
+    if any(r.rpartition("=")[2] == "sim" for r in robots):
+        require_extra("pybullet", "sim", f"{command} with a simulated robot")
 
 
 def parse_list(text: str) -> list[str]:

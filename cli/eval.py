@@ -12,7 +12,7 @@ from rich.table import Table
 from ltdata.sim import constants as C
 from ltdata.store import atomic_write_json
 
-from .common import console, out, parse_list, progress_bar, user_errors
+from .common import console, out, parse_list, progress_bar, require_policy_extras, user_errors
 
 
 @user_errors
@@ -33,6 +33,7 @@ def eval_command(
     list_conditions: bool = typer.Option(False, "--list-conditions", help="Print the paper's task conditions and exit."),
 ) -> None:
     """Evaluate a policy in the simulator: success rate (Wilson 95 % CI) and SPL (bootstrap CI) per family."""
+    require_policy_extras("ltdata eval", policy, ["sim"])
     from ltdata.sim.evaluate import EvalConfig, evaluate
     from ltdata.sim.tasks import conditions
 

@@ -8,12 +8,13 @@ from typing import Optional
 
 import typer
 
-from ltdata.config import Pipeline, apply_overrides, load_pipeline, parse_set_option
+from ltdata.config import Override, Pipeline, apply_overrides, gather_overrides, load_pipeline
 from ltdata.errors import LtdataError
 from ltdata.executor import LocalExecutor
+from ltdata.extras import require_extra
 from ltdata.stages.ingest import ingest
 
-from .common import console, out, print_rejects, progress_bar, user_errors
+from .common import console, counts_text, out, print_overrides, print_rejects, progress_bar, user_errors
 
 
 @user_errors
@@ -26,24 +27,24 @@ def ingest_command(
     frame_choice: Optional[str] = typer.Option(None, help="latest | nearest frame per tick."),
     time_unit: Optional[str] = typer.Option(None, help="Time unit of robot log and frame times: s|ms|us|ns|auto."),
     workers: int = typer.Option(1, "--workers", "-j", help="Episodes processed in parallel."),
-    strict: bool = typer.Option(False, help="Fail at the first reject instead of reporting and going on."),
+    strict: bool = typer.Option(False, help="Fail at the first rejected episode (tick-level drops are data, not errors)."),
+    strict_ticks: bool = typer.Option(False, help="Fail at the first reject of any kind, dropped ticks and rows included."),
     qa: bool = typer.Option(True, help="Write a sync QA picture per episode."),
     set_: list[str] = typer.Option([], "--set", help="Override any pipeline value: section.key=value."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
     source: str = typer.Option("raw", "--from", help="raw: ltdata raw episodes | rlds: an RLDS (TFDS) dataset directory."),
 ) -> None:
     """Validate raw collect episodes and synchronize them into control-rate steps."""
-    overrides = parse_set_option(set_)
-    overrides.update({
-        "camera.latency": camera_latency,
-        "sync.control_rate_hz": control_rate,
-        "sync.frame_choice": frame_choice,
-        "robot_log.time_unit": time_unit,
-        "camera.time_unit": time_unit,
-    })
+    overrides = gather_overrides(set_, [
+        Override("camera.latency", camera_latency, "--camera-latency"),
+        Override("sync.control_rate_hz", control_rate, "--control-rate"),
+        Override("sync.frame_choice", frame_choice, "--frame-choice"),
+        Override("robot_log.time_unit", time_unit, "--time-unit"),
+        Override("camera.time_unit", time_unit, "--time-unit"),
+    ])
     pipe = apply_overrides(load_pipeline(pipeline), overrides)
     if source == "rlds":
-        _ingest_rlds(raw_dir, out_dir, pipe, strict, as_json)
+        _ingest_rlds(raw_dir, out_dir, pipe, strict, as_json, overrides)
         return
     if source != "raw":
         raise LtdataError(f"--from {source!r}: choose raw or rlds")
@@ -58,21 +59,45 @@ def ingest_command(
             hours[0] += h
             bar.update(tasks[phase], advance=n, extra=f"{hours[0]:.2f} h" if phase == "sync" else "")
 
-        report = ingest(raw_dir, out_dir, pipe, executor=LocalExecutor(workers), strict=strict, qa_plots=qa, progress=on_progress)
+        report = ingest(raw_dir, out_dir, pipe, executor=LocalExecutor(workers), strict=strict, strict_ticks=strict_ticks,
+                        qa_plots=qa, progress=on_progress)
+    s = {**report.summary(), "latency": _latencies(report.latencies), "overrides": [o.to_dict() for o in overrides]}
     if as_json:
-        out.print_json(json.dumps(report.summary()))
-    else:
-        s = report.summary()
-        console.print(
-            f"[green]ingested[/] {s['episodes']} episode(s), {s['steps']} steps at {pipe.sync.control_rate_hz:g} Hz, "
-            f"{s['hours']:.3f} h -> {s['store']}  (resumed {s['resumed']}, rejected episodes {s['rejected_episodes']}, "
-            f"latency: {s['latency_methods']}, time units: {s['time_units']})"
-        )
-        print_rejects(report.rejects)
+        out.print_json(json.dumps(s))
+        return
+    units = ", ".join(f"{unit} ({n})" for unit, n in s["time_units"].items()) or "none"
+    console.print(
+        f"[green]ingested[/] {s['episodes']} episode(s), {s['steps']} steps at {pipe.sync.control_rate_hz:g} Hz, "
+        f"{s['hours']:.3f} h -> {s['store']}  (resumed {s['resumed']}, rejected episodes {s['rejected_episodes']}, "
+        f"latency: {counts_text(s['latency_methods'])}, time units: {units})", highlight=False, soft_wrap=True)
+    shown = s["latency"][:8]
+    if shown:
+        more = f", ... and {len(s['latency']) - len(shown)} more" if len(s["latency"]) > len(shown) else ""
+        console.print("camera latency: " + ", ".join(
+            f"{r['episode_id']}/{r['camera']} {r['latency_ms']:g} ms"
+            + (f" +- {r['stderr_ms']:g}" if r["stderr_ms"] is not None else "") + f" ({r['source']})"
+            for r in shown) + more, highlight=False, soft_wrap=True)
+    for r in (r for r in s["latency"] if r["source"] == "fallback"):
+        console.print(f"[yellow]latency_fallback[/] {r['episode_id']}/{r['camera']}: {r['latency_ms']:g} ms, {r['why']}",
+                      highlight=False, soft_wrap=True)
+    print_overrides(overrides)
+    print_rejects(report.rejects)
 
 
-def _ingest_rlds(rlds_dir: Path, out_dir: Path, pipe: Pipeline, strict: bool, as_json: bool) -> None:
+def _latencies(chosen: list[dict]) -> list[dict]:
+    """Camera latency per ingested episode and camera in ms, where it came from (configured, manifest,
+    estimated, aggregate, fallback) and why."""
+    def ms(v: float | None) -> float | None:
+        return None if v is None else round(1e3 * v, 1)
+
+    return [{"episode_id": r["episode_id"], "camera": r["camera"], "latency_ms": ms(r["latency_s"]), "source": r["method"],
+             "stderr_ms": ms(r["stderr_s"]), "why": r["why"]} for r in chosen]
+
+
+def _ingest_rlds(rlds_dir: Path, out_dir: Path, pipe: Pipeline, strict: bool, as_json: bool,
+                 overrides: list[Override]) -> None:
     """`--from rlds`: import an RLDS dataset (frames as encoded-image sources, instructions as segments)."""
+    require_extra("tensorflow_datasets", "rlds", "ltdata ingest --from rlds")
     from ltdata.stages.import_rlds import import_rlds
 
     with progress_bar() as bar:
@@ -82,13 +107,14 @@ def _ingest_rlds(rlds_dir: Path, out_dir: Path, pipe: Pipeline, strict: bool, as
             bar.update(task, completed=done, total=total)
 
         report = import_rlds(rlds_dir, out_dir, pipe, strict=strict, progress=on_progress)
-    s = report.summary()
+    s = {**report.summary(), "overrides": [o.to_dict() for o in overrides]}
     if as_json:
         out.print_json(json.dumps(s))
         return
     console.print(
         f"[green]imported[/] {s['episodes']} of {s['episodes_read']} RLDS episode(s), {s['steps']} steps at "
         f"{pipe.sync.control_rate_hz:g} Hz, {s['segments']} segment(s) -> {s['store']}  (resumed {s['resumed']}, "
-        f"rejected episodes {s['rejected_episodes']}, unlabeled steps {s['unlabeled_steps']})"
-    )
+        f"rejected episodes {s['rejected_episodes']}, unlabeled steps {s['unlabeled_steps']})",
+        highlight=False, soft_wrap=True)
+    print_overrides(overrides)
     print_rejects(report.rejects)

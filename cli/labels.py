@@ -9,10 +9,11 @@ from typing import Optional
 
 import typer
 
-from ltdata.config import apply_overrides, parse_pipeline, parse_set_option
+from ltdata.config import Override, apply_overrides, gather_overrides, parse_pipeline
+from ltdata.errors import InputError, UsageError
 from ltdata.store import Store
 
-from .common import console, out, print_rejects, progress_bar, user_errors
+from .common import console, out, print_overrides, print_rejects, progress_bar, user_errors
 
 labels_app = typer.Typer(help="Annotation tools: export tasks to label, import their exports.", no_args_is_help=True)
 
@@ -36,9 +37,16 @@ def relabel_join_command(
     from ltdata.stages.relabel_join import relabel_join
 
     store = Store.open(store_dir)
-    overrides = parse_set_option(set_)
-    overrides.update({"labels.time_unit": time_unit, "labels.clip_tolerance_s": clip_tolerance, "labels.min_steps": min_steps,
-                      "labels.gap_policy": gap_policy, "labels.nfkc": nfkc, "labels.lowercase": lowercase})
+    overrides = gather_overrides(set_, [
+        Override("labels.time_unit", time_unit, "--time-unit"),
+        Override("labels.clip_tolerance_s", clip_tolerance, "--clip-tolerance"),
+        Override("labels.min_steps", min_steps, "--min-steps"),
+        Override("labels.gap_policy", gap_policy, "--gap-policy"),
+        Override("labels.nfkc", nfkc, "--nfkc"), Override("labels.lowercase", lowercase, "--lowercase"),
+    ])
+    elsewhere = [o.key for o in overrides if not o.key.startswith("labels.")]
+    if elsewhere:
+        raise UsageError(f"--set {', '.join(elsewhere)}: relabel-join reads only labels.* settings")
     config = apply_overrides(parse_pipeline(store.info().pipeline, where=f"{store.root}/store.json"), overrides).labels
     with progress_bar() as bar:
         tasks: dict[str, int] = {}
@@ -51,15 +59,29 @@ def relabel_join_command(
         report = relabel_join(store_dir, list(label_files), config, strict=strict, replace=replace, progress=on_progress)
     s = report.summary()
     if as_json:
-        out.print_json(json.dumps({**s, "labels_config": dataclasses.asdict(config)}))
+        out.print_json(json.dumps({**s, "labels_config": dataclasses.asdict(config),
+                                   "overrides": [o.to_dict() for o in overrides]}))
+        _fail_if_nothing_was_read(label_files, report.rejects)
         return
     console.print(
         f"[green]joined[/] {s['labels_read']} label(s) from {s['files'] - s['files_skipped']} new/changed file(s) "
         f"({s['files_skipped']} unchanged) -> {s['segments']} segment(s) in {s['store']}/segments.parquet  "
         f"(merged duplicates {s['merged_duplicates']}, split at gaps {s['split_labels']}, rejects {s['rejects']})",
-        highlight=False,
+        highlight=False, soft_wrap=True,
     )
+    print_overrides(overrides)
     print_rejects(report.rejects)
+    _fail_if_nothing_was_read(label_files, report.rejects)
+
+
+def _fail_if_nothing_was_read(label_files: list[Path], rejects: list) -> None:
+    """Exit 3 when every label file named on this command line was missing: the run joined nothing."""
+    from ltdata.schema import Reason
+
+    named = {str(Path(f).resolve()) for f in label_files}
+    missing = {r.file for r in rejects if r.reason == Reason.MISSING_FILE.value and r.file in named}
+    if missing == named:
+        raise InputError(f"no label file could be read: {', '.join(sorted(missing))} not found")
 
 
 @user_errors
@@ -103,6 +125,7 @@ def export_tasks_command(
     fmt: str = typer.Option("label-studio", "--format", help="Annotation tool (label-studio)."),
     url_prefix: str = typer.Option("", help="Prefix of each video URL, e.g. '/data/local-files/?d='."),
     relative_to: Optional[Path] = typer.Option(None, help="Write video paths relative to this folder."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """One annotation task per collect episode (its primary video) plus the labeling config."""
     from ltdata.errors import LtdataError
@@ -111,5 +134,8 @@ def export_tasks_command(
     if fmt != "label-studio":
         raise LtdataError(f"--format {fmt!r}: only label-studio is supported")
     res = export_tasks(Store.open(store_dir), out_file, url_prefix=url_prefix, relative_to=relative_to)
+    if as_json:
+        out.print_json(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in res.items()}))
+        return
     console.print(f"[green]wrote[/] {res['tasks']} task(s) -> {res['out']}; labeling config (frameRate {res['fps']:g}) -> "
                   f"{res['label_config']}", highlight=False)

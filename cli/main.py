@@ -12,6 +12,7 @@ from .ingest import ingest_command
 from .train import train_command
 from .publish import merge_command, publish_command, validate_command
 from .labels import labels_app, relabel_join_command, stats_command
+from .annotate import annotate_command, view_command
 from .run import run_command
 from .collect import COLLECT_CONTEXT, collect_command
 
@@ -51,6 +52,8 @@ app.command("stats")(stats_command)
 app.command("run")(run_command)
 app.command("collect", context_settings=COLLECT_CONTEXT)(collect_command)
 app.add_typer(labels_app, name="labels")
+app.command("annotate")(annotate_command)
+app.command("view")(view_command)
 
 
 @app.command("demo")

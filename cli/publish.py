@@ -8,11 +8,12 @@ from typing import Optional
 
 import typer
 
-from ltdata.config import apply_overrides, load_pipeline, parse_set_option
-from ltdata.errors import LtdataError
+from ltdata.config import Override, apply_overrides, gather_overrides, load_pipeline
+from ltdata.errors import EXIT_FAILURE
 from ltdata.executor import LocalExecutor
+from ltdata.extras import require_extra
 
-from .common import console, out, parse_size, print_rejects, progress_bar, user_errors
+from .common import console, counts_text, out, parse_size, print_overrides, print_rejects, progress_bar, user_errors
 
 
 def _pipeline_of(store: Path, pipeline: Optional[str]):
@@ -46,15 +47,19 @@ def publish_command(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Publish the store as a training dataset (LeRobot v3.0)."""
+    if fmt == "rlds":
+        require_extra("tensorflow_datasets", "rlds", "ltdata publish --format rlds")
     from ltdata.stages.publish import publish
 
-    overrides = parse_set_option(set_)
-    if image_size:
-        w, h = parse_size(image_size, "--image-size")
-        overrides.update({"publish.image_width": w, "publish.image_height": h})
-    overrides.update({"publish.layout": layout, "publish.codec": codec, "publish.crf": crf, "publish.g": gop,
-                      "publish.preset": preset, "publish.validation_share": validation_share})
-    overrides["rlds.variant"] = format_variant
+    w, h = parse_size(image_size, "--image-size") if image_size else (None, None)
+    overrides = gather_overrides(set_, [
+        Override("publish.image_width", w, "--image-size"), Override("publish.image_height", h, "--image-size"),
+        Override("publish.layout", layout, "--layout"), Override("publish.codec", codec, "--codec"),
+        Override("publish.crf", crf, "--crf"), Override("publish.g", gop, "--g"),
+        Override("publish.preset", preset, "--preset"),
+        Override("publish.validation_share", validation_share, "--validation-share"),
+        Override("rlds.variant", format_variant, "--format-variant"),
+    ])
     pipe = apply_overrides(_pipeline_of(store, pipeline), overrides)
     with progress_bar() as bar:
         task = bar.add_task("publishing store episodes", total=None, extra="")
@@ -64,7 +69,7 @@ def publish_command(
 
         report = publish(store, out_dir, pipe, fmt=fmt, append=append, executor=LocalExecutor(workers),
                          strict=strict, progress=on_progress)
-    s = report.summary()
+    s = {**report.summary(), "overrides": [o.to_dict() for o in overrides]}
     if as_json:
         out.print_json(json.dumps(s))
     elif report.up_to_date:
@@ -72,9 +77,11 @@ def publish_command(
     else:
         console.print(
             f"[green]published[/] {s['episodes']} episode(s) ({s['new_episodes']} new), {s['frames']} frames, "
-            f"{s['tasks']} task(s), splits {s['splits']} -> {s['out']}  (layout {s['layout']}, "
-            f"resumed {s['resumed_sources']} store episode(s))"
+            f"{s['tasks']} task(s), splits {counts_text(s['splits'])} -> {s['out']}  (layout {s['layout']}, "
+            f"resumed {s['resumed_sources']} store episode(s))", highlight=False, soft_wrap=True
         )
+    if not as_json:
+        print_overrides(overrides)
     print_rejects(report.rejects)
 
 
@@ -91,38 +98,31 @@ def validate_command(
     if as_json:
         out.print_json(json.dumps([{"check": p.check, "where": p.where, "message": p.message} for p in problems]))
     elif not problems:
-        console.print(f"[green]ok[/] {dataset}: no violations")
+        console.print(f"[green]ok[/] {dataset}: no violations", highlight=False, soft_wrap=True)
     else:
-        console.print(f"[bold red]{len(problems)} violation(s)[/] in {dataset}:")
+        console.print(f"[bold red]{len(problems)} violation(s)[/] in {dataset}:", highlight=False, soft_wrap=True)
         for p in problems[:50]:
             console.print(f"  {p}", highlight=False, soft_wrap=True)
         if len(problems) > 50:
             console.print(f"  ... and {len(problems) - 50} more")
-    if problems:
-        raise typer.Exit(1)
+    if problems:  # exit 1 like a failure, told apart from a crash by this last line
+        checks = ", ".join(sorted({p.check for p in problems}))
+        console.print(f"invalid: {dataset} fails {len(problems)} check(s) ({checks})", highlight=False, soft_wrap=True)
+        raise typer.Exit(EXIT_FAILURE)
 
 
 @user_errors
 def merge_command(
     datasets: list[Path] = typer.Argument(..., help="Two or more LeRobot v3.0 datasets with the same features."),
     out_dir: Path = typer.Option(..., "--out", "-o", help="New dataset folder."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Merge LeRobot v3.0 datasets (same features and fps) into a new one."""
-    from ltdata.formats.lerobot import merge
-    from ltdata.store import new_tmp_dir, replace_dir
+    from ltdata.stages.publish import merge_datasets
 
-    if len(datasets) < 2:
-        raise LtdataError("merge needs at least two datasets")
-    if out_dir.exists() and any(out_dir.iterdir()):
-        raise LtdataError(f"{out_dir}: exists and is not empty")
-    tmp = new_tmp_dir(out_dir.resolve().parent, out_dir.name)
-    try:
-        s = merge([Path(d) for d in datasets], tmp)
-        replace_dir(tmp, out_dir)
-    except BaseException:
-        import shutil
-
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    s = merge_datasets([Path(d) for d in datasets], out_dir)
+    if as_json:
+        out.print_json(json.dumps({**s, "datasets": [str(d) for d in datasets], "out": str(out_dir)}))
+        return
     console.print(f"[green]merged[/] {len(datasets)} datasets: {s['episodes']} episodes, {s['frames']} frames, "
                   f"{s['tasks']} tasks -> {out_dir}")

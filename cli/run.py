@@ -10,7 +10,11 @@ from rich.table import Table
 
 from ltdata.robot.safety import SafetyConfig
 
-from .common import console, out, user_errors
+from .common import console, out, require_policy_extras, user_errors
+
+
+def _say(text: str) -> None:
+    console.print(text, highlight=False, soft_wrap=True)  # never wrapped: the console URL must stay whole
 
 
 def _summary(result) -> None:
@@ -29,17 +33,20 @@ def _summary(result) -> None:
         out.print(f"recorded {ep}", highlight=False)
 
 
-def _spec(robot, camera, policy, rate, instruction, dry_run, max_step, latency, family, seed, z_mm, speed, device):
+def _spec(robot, camera, policy, rate, instruction, dry_run, max_speed, latency, family, seed, z_mm, speed, device):
     from ltdata.robot.setup import RunSpec
 
     xarm = {k: v for k, v in (("z_mm", z_mm), ("speed_mm_s", speed)) if v is not None}
     return RunSpec(robots=robot, cameras=camera, policy=policy, rate_hz=rate, instruction=instruction,
-                   safety=SafetyConfig(max_step_m=max_step, dry_run=dry_run), camera_latency_s=latency,
+                   safety=SafetyConfig(max_speed_m_s=max_speed, dry_run=dry_run), camera_latency_s=latency,
                    family=None if family == "none" else family, seed=seed, xarm=xarm, device=device)
 
 
 ROBOT = typer.Option(..., "--robot", help="[NAME=]sim or [NAME=]xarm:IP; repeat for several robots.")
 CAMERA = typer.Option(["sim"], "--camera", help="sim, realsense[:SERIAL], realsense-bag:PATH or opencv:N; one per robot, in order.")
+MAX_SPEED = typer.Option(SafetyConfig.max_speed_m_s, "--max-speed", "--max-step",
+                         help="Fastest setpoint motion (m/s, > 0); one tick moves at most this / the control rate.")
+PORT = typer.Option(8765, help="Web console port on 127.0.0.1 (0 = any free one); bound before any robot starts.")
 
 
 @user_errors
@@ -51,11 +58,11 @@ def run_command(
     record: Path | None = typer.Option(None, "--record", help="Record every robot as raw episodes here."),
     operator: str = typer.Option("", help="Operator name for recordings (default: the login name)."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Compute and show actions, never move."),
-    max_step: float = typer.Option(SafetyConfig.max_step_m, help="Longest setpoint move per tick (m)."),
+    max_speed: float = MAX_SPEED,
     rate: float | None = typer.Option(None, help="Control rate (Hz); default: the policy's (built-ins: 5)."),
     camera_latency: float = typer.Option(0.08, help="Camera latency model (s), as in training."),
     web: bool = typer.Option(True, "--web/--no-web", help="Serve the web console on localhost."),
-    port: int = typer.Option(8765, help="Web console port."),
+    port: int = PORT,
     terminal: bool = typer.Option(True, "--terminal/--no-terminal", help="Read commands from this terminal."),
     duration: float | None = typer.Option(None, help="Stop after this many seconds."),
     family: str = typer.Option("block2block", help="Sim task family drawn at reset, or 'none'."),
@@ -65,12 +72,13 @@ def run_command(
     device: str = typer.Option("cpu", help="Torch device for a checkpoint policy."),
 ) -> None:
     """Run a policy on robots in real time under a language console (terminal + web page)."""
+    require_policy_extras("ltdata run", policy, robot)
     from ltdata.robot.setup import run_session
 
-    spec = _spec(robot, camera, policy, rate, instruction, dry_run, max_step, camera_latency, family, seed, z_mm,
+    spec = _spec(robot, camera, policy, rate, instruction, dry_run, max_speed, camera_latency, family, seed, z_mm,
                  speed, device)
     result = run_session(spec, record_dir=record, operator_name=operator, web_port=port if web else None,
-                         terminal=terminal, duration_s=duration, say=lambda s: console.print(s, highlight=False))
+                         terminal=terminal, duration_s=duration, say=_say)
     _summary(result)
 
 
@@ -83,9 +91,9 @@ def collect_robot_command(
     operator: str = typer.Option("", help="Operator name (default: the login name)."),
     speed: float = typer.Option(0.1, help="Teleop speed (m/s)."),
     rate: float = typer.Option(10.0, help="Teleop command rate (Hz)."),
-    max_step: float = typer.Option(SafetyConfig.max_step_m, help="Longest setpoint move per tick (m)."),
+    max_speed: float = MAX_SPEED,
     camera_latency: float = typer.Option(0.08, help="Camera latency model (s)."),
-    port: int = typer.Option(8765, help="Web console port."),
+    port: int = PORT,
     duration: float | None = typer.Option(None, help="Stop after this many seconds (default: until /quit or q)."),
     seed: int | None = typer.Option(None),
 ) -> None:
@@ -95,7 +103,7 @@ def collect_robot_command(
 
     if teleop not in ("web", "keyboard"):
         raise typer.BadParameter("--teleop must be web or keyboard")
-    spec = _spec(robot, camera, "teleop", rate, "", False, max_step, camera_latency, "none", seed, None, None, "cpu")
+    spec = _spec(robot, camera, "teleop", rate, "", False, max_speed, camera_latency, "none", seed, None, None, "cpu")
     spec.teleop_speed_m_s = speed
     source = TeleopInput()
 
@@ -104,7 +112,7 @@ def collect_robot_command(
 
         def on_key(ch: str) -> bool:
             if ch == "!":
-                session.emergency_stop()
+                console.print(session.emergency_stop("keyboard").message(), highlight=False)
             elif ch == "p":
                 console.print(f"prompt: {op.new_prompt()}", highlight=False)
             elif ch == "q":
@@ -117,6 +125,6 @@ def collect_robot_command(
 
     result = run_session(spec, record_dir=out_dir, operator_name=operator, web_port=port, terminal=teleop == "web",
                          duration_s=duration, teleop=source, prompts=True,
-                         say=lambda s: console.print(s, highlight=False),
+                         say=_say,
                          on_started=keys if teleop == "keyboard" else None)
     _summary(result)

@@ -91,7 +91,8 @@ def run_demo(out: str | Path, *, minutes: float = 1.0, episode_minutes: float = 
     tcfg.model.image_height, tcfg.model.image_width = 90, 160
     run = train(out / "lerobot", out / "train", tcfg)
     result.steps["train"] = {"checkpoint": str(run.checkpoint), "train_loss": run.train_loss, "val_loss": run.val_loss}
-    say(f"    train loss {run.train_loss:.3f}, validation loss {run.val_loss}; checkpoint {run.checkpoint}; "
+    val = "n/a" if run.val_loss is None else f"{run.val_loss:.4g}"
+    say(f"    train loss {run.train_loss:.4g}, validation loss {val}; checkpoint {run.checkpoint}; "
         f"curve {out / 'train' / 'learning_curve.png'}")
 
     from .sim.evaluate import EvalConfig, evaluate

@@ -51,3 +51,7 @@ class RejectError(InputError):
     def __init__(self, stage: str, file: str, record: str, reason: Reason | str, message: str):
         self.reject = Reject(stage, str(file), str(record), Reason(reason).value, message)
         super().__init__(str(self.reject))
+
+    def __reduce__(self):  # pickles whole (a worker process sends it to its parent)
+        r = self.reject
+        return type(self), (r.stage, r.file, r.record, r.reason, r.message)

@@ -45,17 +45,25 @@ def check_id(value: object, what: str) -> str:
     return value  # type: ignore[return-value]
 
 
+def _resolve(path: Path) -> Path | None:
+    """`path` with every symlink followed, or None for a symlink loop (Python 3.11 raises RuntimeError)."""
+    try:
+        return path.resolve()
+    except (RuntimeError, OSError):
+        return None
+
+
 def is_within(path: str | Path, root: str | Path) -> bool:
-    """True when `path`, resolved (symlinks followed), is `root` or lies under it."""
-    path, root = Path(path).resolve(), Path(root).resolve()
-    return path == root or root in path.parents
+    """True when `path`, resolved (symlinks followed), is `root` or lies under it (a symlink loop is not)."""
+    resolved, base = _resolve(Path(path)), _resolve(Path(root))
+    return resolved is not None and base is not None and (resolved == base or base in resolved.parents)
 
 
 def safe_child(root: str | Path, *parts: str) -> Path:
     """`root / parts...`, refused unless it resolves strictly below `root` (never root itself)."""
     root = Path(root)
     path = root.joinpath(*parts)
-    resolved, base = path.resolve(), root.resolve()
-    if base not in resolved.parents:
+    resolved, base = _resolve(path), _resolve(root)
+    if resolved is None or base is None or base not in resolved.parents:
         raise LtdataError(f"{path}: refusing to write or delete outside {root}")
     return path

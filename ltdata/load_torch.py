@@ -11,12 +11,10 @@ from typing import Any
 import numpy as np
 
 from .errors import LtdataError
+from .extras import require_extra
 from .schema import lerobot_image_key
 
-try:
-    import torch
-except ImportError:  # pragma: no cover - torch is an optional extra
-    raise LtdataError('ds.torch() needs PyTorch: pip install ".[train]"') from None
+torch = require_extra("torch", "train", "ds.torch()")
 
 
 class StepDataset(torch.utils.data.Dataset):

@@ -25,10 +25,11 @@ class LockedError(OutputError):
     """Another live process holds the lock."""
 
 
-def lock_path_for(target: str | Path) -> Path:
-    """Where the lock of `target` lives: inside it when it is a directory, else beside it."""
+def lock_path_for(target: str | Path, beside: bool = False) -> Path:
+    """Where the lock of `target` lives: inside it when it is a directory, else (or with `beside`:
+    for an output replaced whole by a rename, like a published dataset) beside it."""
     target = Path(target)
-    return target / LOCK_NAME if target.is_dir() else target.with_name(f".{target.name}{LOCK_NAME}")
+    return target / LOCK_NAME if target.is_dir() and not beside else target.with_name(f".{target.name}{LOCK_NAME}")
 
 
 def _pid_alive(pid: int) -> bool:
@@ -59,9 +60,9 @@ def _is_stale(owner: dict | None) -> bool:
 
 
 @contextmanager
-def exclusive_lock(target: str | Path, what: str) -> Iterator[Path]:
+def exclusive_lock(target: str | Path, what: str, *, beside: bool = False) -> Iterator[Path]:
     """Hold the lock of `target` (e.g. a store root) for the duration of the block."""
-    path = lock_path_for(target)
+    path = lock_path_for(target, beside)
     path.parent.mkdir(parents=True, exist_ok=True)
     me = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.time()}
     for _ in range(2):

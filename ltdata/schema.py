@@ -154,6 +154,20 @@ class Reason(str, enum.Enum):
     STORE_MISMATCH = "store_mismatch"
     BAD_FEATURE = "bad_feature"
     DUPLICATE_EPISODE = "duplicate_episode"
+    # untrusted input (ingest guards, docs/bad-input.md)
+    NOT_AN_EPISODE = "not_an_episode"  # a folder without manifest.json beside the episodes (a note, not an error)
+    PATH_OUTSIDE = "path_outside"  # a manifest path leaving its episode folder
+    NOT_A_FILE = "not_a_file"  # an input that is a device, FIFO, socket or directory
+    TOO_LARGE = "too_large"  # an input file over the pipeline's size limit
+    TIMEOUT = "timeout"  # an episode's work ran past inputs.episode_timeout_s (or its worker died)
+    OUT_OF_BOUNDS = "out_of_bounds"  # a position outside the physical bounds (workspace box plus margin)
+    # names that become paths (ltdata/ids.py), label records that do not match their documented format
+    INVALID_ID = "invalid_id"
+    BAD_LABEL = "bad_label"
+    TEXT_TOO_LONG = "text_too_long"
+    # timing (docs/sync.md)
+    CLOCK_SLIP = "clock_slip"  # a run of frames off the fitted frame clock: their frame numbers cannot be trusted
+    IMPLAUSIBLE_SPAN = "implausible_span"  # a stream's times span far more than its rows take (a clock jump)
 
 
 @dataclass(frozen=True)

@@ -18,21 +18,27 @@ at all, so a crash never leaves a half episode that a re-run would trust.
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import inspect
 import json
 import os
+import re
 import shutil
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable, Iterator, TypeVar
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 import xxhash
 
 from . import __version__
-from .errors import LtdataError
+from .errors import InputError, LtdataError, OutputError
+from .ids import safe_child
+from .locks import exclusive_lock
 from .schema import REJECT_FIELDS, STORE_FORMAT, STORE_VERSION, Reject
 
 STORE_FILE = "store.json"
@@ -85,8 +91,20 @@ def replace_dir(tmp_dir: Path, final_dir: Path) -> None:
 
 
 def new_tmp_dir(parent: Path, name: str) -> Path:
+    """A private temp dir beside its final place; once renamed it is an output, so it gets the mode a
+    plain mkdir would give (mkdtemp's 0700 would hide checkpoints and datasets from group and others)."""
     parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent))
+    tmp.chmod(0o777 & ~_umask())
+    return tmp
+
+
+@functools.cache
+def _umask() -> int:
+    """The process umask, read once (setting it to read it is not thread-safe, so never again later)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def remove_leftover_dirs(parent: Path) -> None:
@@ -95,6 +113,62 @@ def remove_leftover_dirs(parent: Path) -> None:
         for p in parent.iterdir():
             if p.name.startswith(".") and (".tmp-" in p.name or ".old-" in p.name) and p.is_dir():
                 shutil.rmtree(p, ignore_errors=True)
+
+
+def ensure_output_dir(path: str | Path, what: str) -> bool:
+    """Create the output directory `path` (True if this call created it); a clear OutputError if it cannot be."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{path}: is a file, not a {what} directory; choose another output")
+    try:
+        path.mkdir(parents=True)
+        return True
+    except FileExistsError:
+        if not path.is_dir():
+            raise OutputError(f"{path}: exists and is not a {what} directory; choose another output") from None
+        return False
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot create the {what} directory: {exc.strerror}") from None
+
+
+@contextmanager
+def store_lock(root: str | Path) -> Iterator[Path]:
+    """Hold the one-writer lock of the store at `root` (created if missing) for the block.
+
+    Every stage that rewrites a store (ingest, relabel-join) holds it; a second writer gets a
+    ``LockedError`` (an OutputError, exit 1) naming the owner; a lock whose owner died is taken over.
+    A store directory this call created and nothing wrote into is removed again.
+    """
+    root = Path(root)
+    created = ensure_output_dir(root, "store")
+    try:
+        with exclusive_lock(root, "store") as path:
+            yield path
+    finally:
+        if created:
+            try:
+                root.rmdir()
+            except OSError:
+                pass  # not empty: the stage wrote the store
+
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def with_store_lock(param: str) -> Callable[[F], F]:
+    """Decorate a stage so it runs holding `store_lock` on its argument named `param`."""
+
+    def decorate(fn: F) -> F:
+        sig = inspect.signature(fn)
+
+        @functools.wraps(fn)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            with store_lock(sig.bind(*args, **kwargs).arguments[param]):
+                return fn(*args, **kwargs)
+
+        return wrapper  # type: ignore[return-value]
+
+    return decorate
 
 
 # ---------------------------------------------------------------------------- fingerprints
@@ -248,10 +322,10 @@ class Store:
     def open(cls, root: str | Path) -> Store:
         store = cls(root)
         if not store.exists():
-            raise LtdataError(f"{store.root}: not an ltdata store (no {STORE_FILE}); run `ltdata ingest` first")
+            raise InputError(f"{store.root}: not an ltdata store (no {STORE_FILE}); run `ltdata ingest` first")
         info = store.info()
         if info.format != STORE_FORMAT or info.version > STORE_VERSION:
-            raise LtdataError(
+            raise InputError(
                 f"{store.root}: store format {info.format} v{info.version} is not readable by "
                 f"ltdata {__version__} (reads {STORE_FORMAT} <= v{STORE_VERSION})"
             )
@@ -278,13 +352,28 @@ class Store:
     # -- paths
 
     def episode_dir(self, episode_id: str) -> Path:
-        return self.root / EPISODE_DIR / episode_id
+        """`episodes/<id>`, refused (LtdataError) unless it resolves inside the store."""
+        return safe_child(self.root / EPISODE_DIR, episode_id)
 
     def steps_path(self, episode_id: str) -> Path:
         return self.episode_dir(episode_id) / STEPS_FILE
 
     def frames_path(self, episode_id: str, camera: str) -> Path:
-        return self.episode_dir(episode_id) / f"frames.{camera}.parquet"
+        return safe_child(self.episode_dir(episode_id), f"frames.{camera}.parquet")
+
+    def discard_episode(self, episode_id: str, *, leftovers: bool = False) -> None:
+        """Remove an episode's directory; with `leftovers`, also what a killed writer of it left there
+        (its temporary and replaced copies: they would otherwise wait for the next run's clean-up)."""
+        final = self.episode_dir(episode_id)
+        doomed = [final]
+        if leftovers and final.parent.is_dir():
+            mine = re.compile(rf"\.{re.escape(episode_id)}\.(tmp|old)-[A-Za-z0-9_]+")
+            doomed += [p for p in final.parent.iterdir() if mine.fullmatch(p.name)]
+        for path in doomed:
+            if path.is_symlink():
+                path.unlink()
+            elif path.exists():
+                shutil.rmtree(path)
 
     # -- consolidated tables
 
@@ -306,7 +395,7 @@ class Store:
     def _read_table(self, name: str) -> pa.Table:
         path = self.root / name
         if not path.exists():
-            raise LtdataError(f"{path}: missing; the store is incomplete (re-run `ltdata ingest`)")
+            raise InputError(f"{path}: missing; the store is incomplete (re-run `ltdata ingest`)")
         return pq.ParquetFile(path).read()  # read_table would pull in pyarrow.dataset + pandas
 
     def episode_ids(self) -> list[str]:
@@ -317,7 +406,7 @@ class Store:
     def episode_meta(self, episode_id: str) -> dict[str, Any]:
         path = self.episode_dir(episode_id) / EPISODE_META
         if not path.exists():
-            raise LtdataError(f"{path}: episode {episode_id!r} is not in the store")
+            raise InputError(f"{path}: episode {episode_id!r} is not in the store")
         return json.loads(path.read_text())
 
     def steps(self, episode_id: str) -> pa.Table:

@@ -7,6 +7,7 @@ TARGET_Y = (-0.3048, 0.3048)
 # The visual board: 0.4572 m (x) by 0.6096 m (y), centred at (0.35, 0).
 BOARD_CENTER = (0.35, 0.0)
 BOARD_SIZE = (0.4572, 0.6096)
-# Where resets place the effector and the blocks.
+# Where resets place the effector and the blocks (the board inset by 0.08 m); the simulator keeps its
+# relative, block-to-block-relative and separate task targets strictly inside it, as the public env.
 RESET_X = (0.23, 0.52)
 RESET_Y = (-0.2248, 0.2248)

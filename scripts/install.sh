@@ -41,6 +41,14 @@ elif ffmpeg_missing; then
   echo "warning: FFmpeg shared libraries not found and no apt-get; install FFmpeg (libavcodec etc.) for torchcodec" >&2
 fi
 
+# Debian's chromium: the browser the tests of `ltdata annotate` / `ltdata view` drive with Playwright
+# (never `playwright install`, which downloads a browser build of its own).
+if command -v apt-get >/dev/null 2>&1 && [ ! -x /usr/bin/chromium ]; then
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium >/dev/null
+fi
+
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/pip install -q --upgrade pip
 .venv/bin/pip install -q -r requirements/dev.txt

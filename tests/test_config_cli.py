@@ -62,4 +62,4 @@ def test_cli_ingest_json_and_errors(raw_corpus, tmp_path):
     bad = runner.invoke(app, ["ingest", str(raw), "--out", str(tmp_path / "s2"), "--set", "sync.bogus=1"])
     assert bad.exit_code == 2 and "unknown key" in bad.output and "Traceback" not in bad.output
     missing = runner.invoke(app, ["ingest", str(tmp_path / "nope"), "--out", str(tmp_path / "s3")])
-    assert missing.exit_code == 2 and "not found" in missing.output
+    assert missing.exit_code == 3 and "not found" in missing.output  # input, not usage

@@ -51,12 +51,13 @@ CASES = {
         lambda d: pq.write_table(pq.read_table(d / "main.frames.parquet").slice(0, 10), d / "main.frames.parquet"),
         "frame_count_mismatch", "main.frames.parquet",
     ),
+    # more rows out of order than robot_log.max_unordered_share (a stray row is dropped, see test_ingest_clock_times.py)
     "duplicate_time": (
-        lambda d: _rewrite_log(d, lambda t: _set_col(t, "time", np.r_[t["time"].to_numpy()[:5], t["time"].to_numpy()[4], t["time"].to_numpy()[6:]])),
+        lambda d: _rewrite_log(d, lambda t: _set_col(t, "time", np.r_[t["time"].to_numpy()[:5], np.repeat(t["time"].to_numpy()[4], 20), t["time"].to_numpy()[25:]])),
         "duplicate_time", "robot.parquet",
     ),
     "non_monotonic": (
-        lambda d: _rewrite_log(d, lambda t: _set_col(t, "time", np.r_[t["time"].to_numpy()[:50], t["time"].to_numpy()[:1], t["time"].to_numpy()[51:]])),
+        lambda d: _rewrite_log(d, lambda t: _set_col(t, "time", np.r_[t["time"].to_numpy()[:50], t["time"].to_numpy()[50:100][::-1], t["time"].to_numpy()[100:]])),
         "non_monotonic_time", "robot.parquet",
     ),
     "missing_column": (lambda d: _rewrite_log(d, lambda t: t.drop_columns(["target_y"])), "missing_column", "robot.parquet"),
@@ -130,13 +131,15 @@ def test_strict_stops_at_first_reject(make_episode, tmp_path):
         ingest(good.parent, tmp_path / "store", small_pipeline(), strict=True, qa_plots=False)
 
 
-def test_directory_without_manifest_is_reported(make_episode, tmp_path):
+def test_directory_without_manifest_is_noted_not_an_error(make_episode, tmp_path):
     good, _ = make_episode("good")
     (good.parent / "stray").mkdir()
     (good.parent / "stray" / "notes.txt").write_text("hi")
     report = ingest(good.parent, tmp_path / "store", small_pipeline(), qa_plots=False)
-    assert report.episodes == 1
-    assert any("stray" in r.file and r.reason == "missing_file" for r in report.rejects)
+    assert report.episodes == 1 and report.rejected_episodes == 0
+    assert any("stray" in r.file and r.reason == "not_an_episode" for r in report.rejects)
+    strict = ingest(good.parent, tmp_path / "store2", small_pipeline(), strict=True, qa_plots=False)
+    assert strict.episodes == 1  # --strict does not stop at a folder that is not an episode
 
 
 def test_duplicate_episode_id_is_rejected(make_episode, tmp_path):
@@ -144,4 +147,6 @@ def test_duplicate_episode_id_is_rejected(make_episode, tmp_path):
     shutil.copytree(a, a.parent / "a_copy")
     report = ingest(a.parent, tmp_path / "store", small_pipeline(), qa_plots=False)
     assert report.episodes == 1
-    assert any("already used" in r.message for r in report.rejects)
+    dup = [r for r in report.rejects if r.reason == "duplicate_episode"]
+    assert len(dup) == 1 and "a_copy" in dup[0].file and str(a) in dup[0].message
+    assert Store.open(tmp_path / "store").episodes()["raw_dir"].to_pylist() == [str(a)]

@@ -173,3 +173,21 @@ def test_two_cameras_each_get_frames_and_latency(make_episode, tmp_path):
     assert np.all(np.abs(d - 40_000_000) < 1_000_000)
     assert {"side.frame_index", "side.capture_ns", "side.offset_ns"} <= set(steps.column_names)
     assert np.all(steps["side.offset_ns"].to_numpy() >= 0)
+
+
+def test_dotted_set_keys_map_single_columns(make_episode, tmp_path):
+    """`--set robot_log.columns.effector_x=ee_x` (the documented form) lands in the column map."""
+    from ltdata.config import parse_set_option
+
+    ep, ref = _reference_steps(make_episode, tmp_path)
+    table = pq.read_table(ep / "robot.parquet")
+    pq.write_table(table.rename_columns(["stamp" if c == "time" else "ee_x" if c == "effector_x" else c for c in table.column_names]),
+                   ep / "robot.parquet")
+    f = pq.read_table(ep / "main.frames.parquet")
+    pq.write_table(f.rename_columns(["timestamp"]), ep / "main.frames.parquet")
+    overrides = parse_set_option(["robot_log.columns.effector_x=ee_x", "robot_log.columns.time=stamp",
+                                  "camera.frame_times.columns.receive_time=timestamp"])
+    pipe = apply_overrides(small_pipeline(), overrides)
+    assert pipe.robot_log.columns == {"effector_x": "ee_x", "time": "stamp"}
+    ingest(ep.parent, tmp_path / "mapped", pipe, qa_plots=False)
+    _steps_equal(Store.open(tmp_path / "mapped").steps("ep"), ref)

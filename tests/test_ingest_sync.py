@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 
 from ltdata import schema
 from ltdata.config import apply_overrides, load_pipeline
@@ -75,3 +76,33 @@ def test_choose_frames_latest_and_nearest():
     ticks = np.array([-5, 0, 99, 160, 310], np.int64)
     np.testing.assert_array_equal(choose_frames(cap, ticks, "latest"), [-1, 0, 0, 1, 3])
     np.testing.assert_array_equal(choose_frames(cap, ticks, "nearest"), [0, 0, 1, 2, 3])
+
+
+def test_one_dropped_frame_before_a_tick_is_not_a_gap(make_episode, tmp_path):
+    """language_table_real tolerates two frame periods (as the sim pipeline): a lone drop keeps the run."""
+    ep, _ = make_episode("drops", duration_s=12.0, drop_rate=0.08, seed=2)
+    one_period = ingest(ep.parent, tmp_path / "one", small_pipeline(**{"sync.frame_tolerance_s": 1 / 30}), qa_plots=False)
+    default = ingest(ep.parent, tmp_path / "two", small_pipeline(), qa_plots=False)
+    assert [r for r in one_period.rejects if r.reason == "frame_gap"]  # the old default lost these steps
+    assert not [r for r in default.rejects if r.reason == "frame_gap"]
+    meta = Store.open(tmp_path / "two").episode_meta("drops")
+    assert meta["cameras"]["main"]["frame_tolerance_ns"] == round(2e9 / 30) and meta["counts"]["runs"] == 1
+
+
+def test_strict_fails_on_rejected_episodes_only(make_episode, tmp_path):
+    import ltdata
+    from ltdata.errors import StrictError
+
+    ep, _ = make_episode("a_gaps", duration_s=8.0, camera_dropouts=((3.0, 3.8),), drop_rate=0.0)
+    (ep.parent / "notes").mkdir()  # a folder beside the episodes: a warning, never an error
+    report = ingest(ep.parent, tmp_path / "strict", small_pipeline(), strict=True, qa_plots=False)
+    assert report.episodes == 1 and {"frame_gap", "not_an_episode"} <= {r.reason for r in report.rejects}
+    with pytest.raises(StrictError, match="--strict-ticks: .*frame_gap"):
+        ingest(ep.parent, tmp_path / "ticks", small_pipeline(), strict_ticks=True, qa_plots=False)
+    assert len(ltdata.load(tmp_path / "ticks")) == 2  # the episode done is in the store, which opens
+    bad, _ = make_episode("b_bad", seed=3)
+    (bad / "main.mp4").unlink()
+    with pytest.raises(StrictError, match="missing_file.*1 episode"):
+        ingest(ep.parent, tmp_path / "fail", small_pipeline(), strict=True, qa_plots=False)
+    assert Store.open(tmp_path / "fail").episode_ids() == ["a_gaps"]
+    assert len(ltdata.load(tmp_path / "fail")) == 2  # two runs of the episode finished before the failure

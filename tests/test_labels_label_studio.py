@@ -141,4 +141,4 @@ def test_bad_export_is_a_file_reject(tmp_path, base_store):
     bad = tmp_path / "bad.json"
     bad.write_text('{"not": "a list"}')
     report = relabel_join(store_dir, [bad, tmp_path / "missing.csv"], LabelsConfig())
-    assert sorted(r.reason for r in report.rejects) == ["missing_file", "unreadable"]
+    assert sorted(r.reason for r in report.rejects) == ["bad_label", "missing_file"]  # JSON, but not an export

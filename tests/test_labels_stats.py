@@ -58,7 +58,7 @@ def test_stats_cli_json_and_png(base_store, tmp_path):
 
 def test_cli_errors_are_one_line(base_store, tmp_path):
     res = CliRunner().invoke(app, ["relabel-join", str(tmp_path / "nostore"), str(tmp_path / "x.csv")])
-    assert res.exit_code == 2 and "not an ltdata store" in " ".join(res.output.split())
+    assert res.exit_code == 3 and "not an ltdata store" in " ".join(res.output.split())
     store_dir = tmp_path / "store"
     shutil.copytree(base_store, store_dir)
     res = CliRunner().invoke(app, ["relabel-join", str(store_dir), str(tmp_path / "x.csv"), "--gap-policy", "merge"])

@@ -143,7 +143,7 @@ def test_collect_layout_loads_in_lerobot(store, tmp_path):
 
 def test_rollover_many_files_still_loads(store, tmp_path):
     out = tmp_path / "ds"
-    pipe = small_pipeline(**{"publish.data_files_size_in_mb": 0.002, "publish.video_files_size_in_mb": 0.01,
+    pipe = small_pipeline(**{"publish.data_files_size_in_mb": 0.0005, "publish.video_files_size_in_mb": 0.002,
                              "publish.chunks_size": 2})
     publish(store.root, out, pipe)
     data_files = list((out / "data").rglob("*.parquet"))

@@ -82,12 +82,12 @@ def test_resume_after_killed_publish(store, tmp_path):
     child.start()
     partial = tmp_path / ".ds.partial"
     deadline = time.time() + 25
-    while time.time() < deadline and not list(partial.glob("pieces/*/result.pkl")):
+    while time.time() < deadline and not list(partial.glob("pieces/*/result.json")):
         time.sleep(0.05)
     child.kill()
     child.join()
     assert not out.exists(), "a killed publish must not leave a dataset in place"
-    assert list(partial.glob("pieces/*/result.pkl")), "the child finished no store episode before the kill"
+    assert list(partial.glob("pieces/*/result.json")), "the child finished no store episode before the kill"
     report = publish(store.root, out, small_pipeline())
     assert report.resumed_sources >= 1
     assert not partial.exists()

@@ -81,7 +81,7 @@ def test_jpeg_quality_reaches_the_encoder(lt_store, tmp_path):  # noqa: F811
 
 @pytest.mark.parametrize("quality", [0, 101])
 def test_bad_jpeg_quality_is_a_clear_error(lt_store, tmp_path, quality):  # noqa: F811
-    with pytest.raises(LtdataError, match=r"\[rlds\] jpeg_quality"):
+    with pytest.raises(LtdataError, match=r"rlds\W{1,2}jpeg_quality"):  # the pipeline's range check, or the writer's
         publish(lt_store, tmp_path / "bad", _pipeline(**{"rlds.jpeg_quality": quality}), fmt="rlds")
     assert not (tmp_path / "bad").exists()
     with pytest.raises(LtdataError, match="1..100"):
@@ -117,7 +117,7 @@ def test_a_publish_that_dies_while_writing_resumes_from_the_worker_pieces(lt_sto
     monkeypatch.setattr(rlds.RldsFormat, "write", dies)
     with pytest.raises(KeyboardInterrupt):
         publish(lt_store, tmp_path / "out", _pipeline(), fmt="rlds")
-    assert not (tmp_path / "out").exists() and list((tmp_path / ".out.partial").glob("pieces/*/result.pkl"))
+    assert not (tmp_path / "out").exists() and list((tmp_path / ".out.partial").glob("pieces/*/result.json"))
     monkeypatch.setattr(rlds.RldsFormat, "write", real_write)
     again = publish(lt_store, tmp_path / "out", _pipeline(), fmt="rlds")
     assert again.resumed_sources == 3 and (again.episodes, again.frames) == (clean.episodes, clean.frames)

@@ -19,8 +19,9 @@ from ltdata.stages.ingest import ingest
 from ltdata.store import Store
 
 
-def _post(url: str, body: dict) -> dict:
-    req = urllib.request.Request(url, data=json.dumps(body).encode(), method="POST")
+def _post(url: str, body: dict, token: str) -> dict:
+    req = urllib.request.Request(url, data=json.dumps(body).encode(), method="POST",
+                                 headers={"Content-Type": "application/json", "X-Ltdata-Token": token})
     try:
         with urllib.request.urlopen(req, timeout=10) as r:
             return json.loads(r.read())
@@ -32,17 +33,20 @@ def test_web_teleop_recording_ingests_with_consistent_timings(tmp_path):
     seen: dict = {}
 
     def drive(session, operator, web):
-        base = web.url
-        with urllib.request.urlopen(base, timeout=10) as r:
-            assert b"instruction" in r.read()
-        with urllib.request.urlopen(base + "frame/left.jpg", timeout=10) as r:
+        token = web.server.guard.token
+        base = f"http://127.0.0.1:{web.server.port}/"
+        get = lambda path: urllib.request.Request(base + path, headers={"X-Ltdata-Token": token})  # noqa: E731
+        browser = urllib.request.build_opener(urllib.request.HTTPCookieProcessor())
+        with browser.open(web.url, timeout=10) as r:  # the printed URL: token -> cookie -> the page
+            assert b"instruction" in r.read() and r.url == base
+        with urllib.request.urlopen(get("frame/left.jpg"), timeout=10) as r:
             assert r.headers["Content-Type"] == "image/jpeg" and r.read()[:2] == b"\xff\xd8"
-        assert _post(base + "api/instruct", {"robot": "left", "text": "push the red moon up"})["ok"]
-        assert _post(base + "api/instruct", {"robot": "nobody", "text": "x"})["status"] == 400
+        assert _post(base + "api/instruct", {"robot": "left", "text": "push the red moon up"}, token)["ok"]
+        assert _post(base + "api/instruct", {"robot": "nobody", "text": "x"}, token)["status"] == 400
         for _ in range(12):  # hold "right" for ~1.2 s, resent every 100 ms like the page does
-            assert _post(base + "api/teleop", {"robot": "left", "vx": 0, "vy": 1})["ok"]
+            assert _post(base + "api/teleop", {"robot": "left", "vx": 0, "vy": 1}, token)["ok"]
             time.sleep(0.1)
-        st = json.loads(urllib.request.urlopen(base + "api/status", timeout=10).read())
+        st = json.loads(urllib.request.urlopen(get("api/status"), timeout=10).read())
         seen["status"] = st
         seen["runner"] = session.robots["left"]
 

@@ -130,16 +130,17 @@ def test_watchdog_holds_on_a_stalled_policy_and_releases():
 
 def test_clamp_step_limit_estop_and_dry_run():
     # pure gate: a long step is shortened, a target past the edge is pulled back
-    g = gate(np.array([0.3, 0.0]), np.array([0.3, 0.0]), SafetyConfig(max_step_m=0.05))
+    g = gate(np.array([0.3, 0.0]), np.array([0.3, 0.0]), 0.05)
     assert g.step_limited and np.allclose(g.target, [0.35, 0.0])
-    g = gate(np.array([0.59, 0.3]), np.array([0.03, 0.03]), SafetyConfig())
+    g = gate(np.array([0.59, 0.3]), np.array([0.03, 0.03]), 0.05)
     assert g.clamped and np.allclose(g.target, HIGH)
-    assert gate(np.array([0.3, 0.0]), np.array([np.nan, 0.0]), SafetyConfig()).rejected
+    assert gate(np.array([0.3, 0.0]), np.array([np.nan, 0.0]), 0.05).rejected
 
-    safety = SafetyConfig(max_step_m=0.05)
+    safety = SafetyConfig(max_speed_m_s=0.25)  # 0.05 m per tick at the policy's 5 Hz
     session, _ = make_session(1, safety=safety, step=0.09, instruction="push right")  # 0.09 m asked per tick
     runner = session.robots["r0"]
     try:
+        assert runner.max_step_m == pytest.approx(0.05)
         wait_ticks(runner, 15)  # 0.75 m at 0.05 m per tick: past the +y edge from anywhere
         steps = np.diff([s.target for s in runner.sent], axis=0)
         assert np.all(np.hypot(steps[:, 0], steps[:, 1]) <= 0.05 + 1e-9)

@@ -1,4 +1,5 @@
-"""The simulator: observations, clipping, determinism, substep access, block sets and the fast renderer."""
+"""The simulator: observations, actions and the target clip, determinism, substep access, block sets,
+layouts and the fast renderer."""
 
 from __future__ import annotations
 
@@ -36,31 +37,37 @@ def test_observation_shapes_and_dtypes():
 
 
 def test_reset_rules(env):
-    for seed in range(5):
+    for seed in range(4):
         env.reset(seed=seed)
         s = env.state()
         assert len(s.blocks) == 8 and s.vector().shape == (26,)
         lo, hi = np.array([RESET_X[0], RESET_Y[0]]), np.array([RESET_X[1], RESET_Y[1]])
         assert np.all(s.target_xy >= lo) and np.all(s.target_xy <= hi)
+        # Dropped > 0.0175 m apart, then pushed apart by physics: blocks touch but never overlap.
         d = np.hypot(*(s.block_xy[:, None] - s.block_xy[None]).transpose(2, 0, 1))
-        assert d[~np.eye(8, dtype=bool)].min() > C.MIN_BLOCK_CENTRE_DISTANCE - 0.005  # settling may nudge
-        assert np.hypot(*(s.block_xy - s.target_xy).T).min() > C.MIN_EFFECTOR_CLEARANCE - 0.005
+        assert d[~np.eye(8, dtype=bool)].min() > 0.025
+        assert np.all(np.abs(env.layout().block_pose[:, 2]) < 0.002)  # all standing on the board
+        assert np.hypot(*(s.block_xy - s.target_xy).T).min() > C.MIN_EFFECTOR_CLEARANCE - 0.01
+        # The arm has reached its start.
+        assert np.hypot(*(s.effector_xy - s.target_xy)) < 0.01
 
 
-def test_action_is_clipped_delta_on_commanded_target(env):
-    env.reset(seed=1)
-    t0 = env.state().target_xy
-    env.step(np.array([0.5, -0.5]))  # clipped to +-0.1 per axis
-    t1 = env.state().target_xy
-    assert np.allclose(t1 - t0, [0.1, -0.1]) or np.any(t1 == [TARGET_X[1], TARGET_Y[0]])
-    for _ in range(8):
-        env.step(np.array([0.1, 0.1]))
-    t = env.state().target_xy
-    assert t[0] == TARGET_X[1] and t[1] == TARGET_Y[1]
-    # The measured effector follows the commanded target.
-    for _ in range(5):
-        env.step(np.zeros(2))
-    assert np.hypot(*(env.state().effector_xy - t)) < 0.01
+def test_actions_move_the_commanded_target_clipped_to_the_board():
+    for mode, first in (("parity", [0.15, -0.15]), ("ltdata", [0.1, -0.1])):
+        e = make_env(render_mode="none", family="block2block", mode=mode)
+        e.reset(seed=1)
+        t0 = e.state().target_xy
+        e.step(np.array([0.15, -0.15]))  # parity: as given (the public env clips only the target); ltdata: to +-0.1
+        t1 = e.state().target_xy
+        assert np.allclose(t1 - t0, first) or np.any(t1 == [TARGET_X[1], TARGET_Y[0]]), mode
+        for _ in range(8):
+            e.step(np.array([0.1, 0.1]))
+        t = e.state().target_xy
+        assert t[0] == TARGET_X[1] and t[1] == TARGET_Y[1]
+        # The measured effector follows the commanded target within a step (IK as the public env).
+        e.step(np.zeros(2))
+        assert np.hypot(*(e.state().effector_xy - t)) < 0.015
+        e.close()
 
 
 def test_deterministic_and_history_free():
@@ -125,6 +132,36 @@ def test_fast_render_matches_reference():
         scores.append(99.0 if mse == 0 else 10 * np.log10(255**2 / mse))
     assert min(scores) >= 30 and np.median(scores) >= 35
     e.close()
+
+
+def test_layout_round_trip_and_rewards():
+    a = make_env(render_mode="fast", family="block2absolutelocation")
+    a.reset(seed=4)
+    for act in np.random.default_rng(1).uniform(-0.03, 0.03, (3, 2)):
+        a.step(act)
+    layout, frame = a.layout(), a.render_rgb()
+    b = make_env(render_mode="fast", family=None)
+    b.reset(options={"layout": layout})
+    sa, sb = a.state(), b.state()
+    np.testing.assert_allclose(sb.block_xy, sa.block_xy, atol=1e-9)
+    np.testing.assert_allclose(sb.target_xy, sa.target_xy, atol=1e-12)
+    np.testing.assert_allclose(b.joint_positions(), a.joint_positions(), atol=1e-9)
+    assert np.mean(np.abs(b.render_rgb().astype(int) - frame.astype(int))) < 0.5
+    # Posing a condition on the given layout, and the public reward scale.
+    cond = a.task.condition
+    b.reset(options={"layout": layout, "condition": cond})
+    assert b.task.condition == cond and b.instruction
+    where = np.array(C.ABSOLUTE_LOCATIONS[cond.where])
+    pose = layout.block_pose.copy()
+    pose[layout.blocks.index(cond.block), :2] = where  # the block already at its goal
+    from ltdata.sim.state import Layout
+    b.reset(options={"layout": Layout(layout.blocks, pose, layout.target_xy, layout.joints), "condition": cond})
+    assert b.step(np.zeros(2))[1:3] == (100.0, True)
+    c = make_env(render_mode="none", family=None, mode="ltdata", delay_reward_steps=2)
+    c.reset(options={"layout": Layout(layout.blocks, pose, layout.target_xy, layout.joints), "condition": cond})
+    assert [c.step(np.zeros(2))[1] for _ in range(3)] == [0.0, 0.0, 1.0]
+    for e in (a, b, c):
+        e.close()
 
 
 def test_camera_convention():

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from ltdata.sim import constants as C
-from ltdata.sim.blocks import OUTLINES, block_mesh, convex_parts
-from ltdata.sim.instructions import decode_instruction, encode_instruction, generate, templates_for
+from ltdata.sim.blocks import SHAPES, block_mesh
+from ltdata.sim.instructions import decode_instruction, encode_instruction, generate, phrasings
 from ltdata.sim.state import SimState
 from ltdata.sim.tasks import Condition, Task, conditions, sample_task, side_points
 from ltdata.errors import LtdataError
@@ -44,8 +44,8 @@ def test_block2absolutelocation_radius(where):
 
 def test_block2relativelocation_target_fixed_at_reset():
     start = state({A: (0.4, 0.1)})
-    target = start.xy(A) + C.RELATIVE_MAGNITUDE * np.array(C.DIRECTIONS["up_left"])
-    t = task(Condition("block2relativelocation", A, where="up_left"), start, target_xy=target)
+    target = start.xy(A) + C.RELATIVE_MAGNITUDES["near"] * np.array(C.DIRECTIONS["up_left"])
+    t = task(Condition("block2relativelocation", A, where="up_left", distance="near"), start, target_xy=target)
     assert t.success(state({A: tuple(target + [0.0999, 0])}))
     assert not t.success(state({A: tuple(target + [0, 0.1001])}))
     assert not t.success(start)
@@ -106,6 +106,9 @@ def test_already_solved_task_is_refused():
     assert sample_task(rng, "block2block", s, Condition("block2block", A, B)) is not None
     near = state({A: (0.35, 0.0), B: (0.35, 0.059)})
     assert sample_task(rng, "block2block", near, Condition("block2block", A, B)) is None
+    # A on the bottom side of B already (and B + offset inside the bounds): refused.
+    side = state({A: (0.38, 0.0), B: (0.3, 0.0)})
+    assert sample_task(rng, "block2blockrelativelocation", side, Condition("block2blockrelativelocation", A, B, "bottom")) is None
 
 
 def test_paper_condition_counts():
@@ -115,33 +118,43 @@ def test_paper_condition_counts():
     assert by_family == {"block2block": 56, "block2absolutelocation": 72, "block2relativelocation": 64,
                          "block2blockrelativelocation": 448, "separate": 56}
     assert len(set(conditions())) == 696
+    with_far = conditions(families=("block2relativelocation",), far=True)
+    assert len(with_far) == 128 and {c.distance for c in with_far} == {"near", "far"}
     with pytest.raises(LtdataError):
         conditions(families=("nope",))
 
 
-def test_instruction_coverage_and_encoding():
+@pytest.mark.parametrize("style", ["parity", "ltdata"])
+def test_instruction_coverage_and_encoding(style):
     rng = np.random.default_rng(0)
+    board = C.BLOCK_SETS["BLOCK_8"]
     for c in conditions() + conditions(families=("point2block",)):
-        options = templates_for(c.family, c.block, c.other, c.where)
-        assert len(options) == len(set(options)) >= 2
-        assert generate(rng, c.family, c.block, c.other, c.where) in options
+        avoid = (c.other,) if c.family == "separate" else ()
+        options = phrasings(style, c.wording(board, avoid))
+        assert len(options) >= 2
+        assert generate(rng, style, c.wording(board, avoid)) in options
     # Every synonym of a set shows up somewhere.
-    texts = set(templates_for("block2absolutelocation", A, where="top_left"))
-    for word in ("push the", "slide the", "towards the", "top left corner", "crescent"):
-        assert any(word in t for t in texts)
+    texts = set(phrasings(style, Condition("block2absolutelocation", A, where="top_left").wording(board)))
+    words = ("push the", "slide the", "put the", "upper left corner") + (("towards the", "crescent") if style == "ltdata" else ())
+    for word in words:
+        assert any(word in t for t in texts), word
     code = encode_instruction("push the red moon")
     assert code.dtype == np.int32 and code.shape == (512,) and decode_instruction(code) == "push the red moon"
     with pytest.raises(LtdataError):
         encode_instruction("x" * 513)
 
 
-@pytest.mark.parametrize("shape", list(OUTLINES))
+@pytest.mark.parametrize("shape", SHAPES)
 def test_block_geometry(shape):
     mesh = block_mesh(shape)
-    assert mesh.radius <= C.BLOCK_MAX_RADIUS and 0.04 <= 2 * mesh.radius <= 0.06
-    # The convex parts tile the outline: their areas add up to the outline's area.
-    def area(poly):
-        x, y = poly[:, 0], poly[:, 1]
-        return 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
-    parts = convex_parts(mesh.outline)
-    assert sum(area(mesh.outline[p]) for p in parts) == pytest.approx(area(mesh.outline), rel=1e-9)
+    assert 0.04 <= 2 * mesh.radius <= 0.06
+    verts, idx, normals = (np.array(a) for a in mesh.visual)
+    assert len(verts) == len(normals) and idx.max() < len(verts) and len(idx) % 3 == 0
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)
+    # Closed and consistently wound: the signed volume is the prism's (area x height, bevels aside).
+    tri = verts[idx.reshape(-1, 3)]
+    volume = np.sum(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2]))) / 6
+    x, y = mesh.outline[:, 0], mesh.outline[:, 1]
+    area = 0.5 * (np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    assert 0.85 * area * C.BLOCK_HEIGHT < volume <= area * C.BLOCK_HEIGHT
+    assert np.all(verts[:, 2] >= 0) and np.isclose(verts[:, 2].max(), C.BLOCK_HEIGHT)

@@ -204,7 +204,7 @@ def test_cli_train_runs_and_reports(toy_dataset, tmp_path):  # noqa: F811
 
     assert tuple(load_policy(summary["checkpoint"]).image_size) == (45, 80)  # --image-size is WIDTHxHEIGHT
     res = CliRunner().invoke(app, ["train", "--dataset", str(tmp_path), "--out", str(tmp_path / "x")])
-    assert res.exit_code == 2 and "not a LeRobot v3.0 dataset" in res.output
+    assert res.exit_code == 3 and "not a LeRobot v3.0 dataset" in res.output
 
 
 def test_periodic_sim_eval_records_success_per_family(toy_dataset, tmp_path):  # noqa: F811

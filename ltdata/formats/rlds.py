@@ -26,6 +26,7 @@ import io
 import json
 import multiprocessing
 import os
+import re
 import shutil
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
@@ -37,7 +38,10 @@ import numpy as np
 
 from .. import schema
 from ..config import RldsConfig
-from ..errors import LtdataError, RejectError
+from ..errors import LtdataError, RejectError, UsageError
+from ..executor import die_with_parent
+from ..extras import require_extra
+from ..ids import check_id, safe_child
 from ..schema import INSTRUCTION_LENGTH, Reason, Reject
 
 if TYPE_CHECKING:  # the publish stage imports this module; only its types are needed here
@@ -67,12 +71,7 @@ EPISODE_METADATA = {
 
 
 def _tfds():
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # TensorFlow's C++ info lines are noise to our users
-    try:
-        import tensorflow_datasets as tfds
-    except ImportError:
-        raise LtdataError("RLDS needs tensorflow-datasets: pip install 'ltdata[rlds]'") from None
-    return tfds
+    return require_extra("tensorflow_datasets", "rlds", "RLDS datasets")  # TensorFlow logs quiet unless asked
 
 
 # ---------------------------------------------------------------------------- values
@@ -166,6 +165,20 @@ class RldsSpec:
 
     def image_keys(self) -> dict[str, str]:
         return {cam: schema.rlds_image_key(cam, i == 0) for i, cam in enumerate(self.cameras)}
+
+
+def check_dataset_name(name: Any, version: Any) -> None:
+    """`rlds.name` and `rlds.version` become folders (DATA_DIR/<name>/<version>/): the id rule of
+    ltdata/ids.py, and TFDS' own rules (a snake_case name, an x.y.z version)."""
+    try:
+        check_id(name, "[rlds] name")
+        check_id(version, "[rlds] version")
+    except LtdataError as exc:
+        raise UsageError(str(exc)) from None
+    if not re.fullmatch(r"[a-z][a-z0-9_]*", name):
+        raise UsageError(f"[rlds] name {name!r}: TFDS dataset names are snake_case (a-z, 0-9, _; a letter first)")
+    if not re.fullmatch(r"\d+\.\d+\.\d+", version):
+        raise UsageError(f"[rlds] version {version!r}: TFDS versions are MAJOR.MINOR.PATCH, e.g. 1.0.0")
 
 
 def check_jpeg_quality(q: Any) -> None:
@@ -298,14 +311,14 @@ class ShardWriter:
 
     def __init__(self, data_dir: str | Path, spec: RldsSpec):
         self.spec = spec
-        self.dir = Path(data_dir) / spec.name / spec.version
+        check_dataset_name(spec.name, spec.version)
+        self.dir = safe_child(data_dir, spec.name, spec.version)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.splits: dict[str, _Shards] = {}
 
     def _open(self, path: Path) -> Any:
         if self.spec.variant == "tfrecord":
-            import tensorflow as tf
-
+            tf = require_extra("tensorflow", "rlds", "RLDS tfrecord shards")
             return tf.io.TFRecordWriter(str(path))
         if self.spec.variant == "array_record":
             from array_record.python.array_record_module import ArrayRecordWriter
@@ -394,7 +407,8 @@ def _ordered_map(fn: Callable[[Any], Any], items: Iterable[Any], workers: int) -
         yield from map(fn, items)
         return
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method)) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method),
+                             initializer=die_with_parent, initargs=(os.getpid(),)) as pool:  # no orphan after kill -9
         window: deque = deque()
         for item in items:
             window.append(pool.submit(fn, item))
@@ -587,6 +601,7 @@ class RldsFormat:
         """A copy configured by the pipeline's [rlds] section and the store's primary camera."""
         rows = store.episodes().select(["primary_camera"]).to_pylist()
         check_jpeg_quality(pipeline.rlds.jpeg_quality)  # before any work starts, not in a worker
+        check_dataset_name(pipeline.rlds.name, pipeline.rlds.version)
         return RldsFormat(pipeline.rlds, rows[0]["primary_camera"] if rows else "")
 
     def settings(self) -> dict[str, Any]:

@@ -6,22 +6,27 @@ Supported export shape (Label Studio "JSON" export of a project using the config
 object with ``email``) and ``result``. A behaviour is a ``timelinelabels`` result
 (``value.ranges = [{"start": f0, "end": f1}, ...]``, 1-based inclusive frame numbers of the video)
 and its command is the ``textarea`` result with the same region ``id`` (``value.text``, a list of
-lines, joined with a space). Cancelled annotations are skipped.
+lines, joined with a space). Cancelled annotations are skipped. Each level is validated with the
+pydantic models of ``labels.models``: a malformed item is a reject naming its field, the rest is read.
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import pyarrow as pa
+from pydantic import BaseModel, ValidationError
 
 from ..errors import LtdataError, RejectError
 from ..schema import Reason, Reject
 from ..store import Store, atomic_write_bytes, atomic_write_json
+from .models import LSAnnotation, LSRange, LSResult, LSTask, LSText, LSTimeline, problem
 from .readers import LABEL_INPUT_SCHEMA, STAGE
+
+M = TypeVar("M", bound=BaseModel)
 
 TIMELINE = "timelinelabels"
 TEXTAREA = "textarea"
@@ -44,62 +49,93 @@ def label_config(fps: float) -> str:
     )
 
 
-def _annotator(annotation: dict[str, Any]) -> str | None:
-    who = annotation.get("completed_by")
-    if isinstance(who, dict):
-        who = who.get("email") or who.get("id")
-    return None if who is None else str(who)
+def _name(raw: Any, key: str, index: int) -> Any:
+    """How a record is called in a reject: its id when it has a usable one, else its position."""
+    value = raw.get(key) if isinstance(raw, dict) else None
+    return value if isinstance(value, (int, str)) and not isinstance(value, bool) else f"#{index}"
+
+
+class _Export:
+    """The labels and rejects of one export, filled item by item (each level validated on its own)."""
+
+    def __init__(self, path: Path):
+        self.path = str(path)
+        self.rows: dict[str, list[Any]] = {name: [] for name in LABEL_INPUT_SCHEMA.names}
+        self.rejects: list[Reject] = []
+
+    def reject(self, record: str, reason: Reason, message: str) -> None:
+        self.rejects.append(Reject(STAGE, self.path, record, reason.value, message))
+
+    def check(self, model: type[M], raw: Any, record: str, prefix: str, reason: Reason = Reason.BAD_LABEL) -> M | None:
+        try:
+            return model.model_validate(raw)
+        except ValidationError as exc:
+            self.reject(record, reason, problem(exc, prefix)[1])
+            return None
+
+    def add(self, episode: str, rng: LSRange, text: str | None, annotator: str | None, label_id: str) -> None:
+        r = self.rows
+        r["episode_id"].append(episode)
+        r["start"].append(rng.start - 1.0)  # 1-based inclusive frame numbers -> 0-based
+        r["end"].append(rng.end - 1.0)
+        r["unit"].append("frame")
+        r["instruction_raw"].append(text)
+        r["annotator"].append(annotator)
+        r["label_id"].append(label_id)
+        r["source_file"].append(self.path)
+        r["source_row"].append(len(r["source_row"]))
+
+    def task(self, raw: Any, t: int) -> None:
+        tid = _name(raw, "id", t)
+        task = self.check(LSTask, raw, f"task {tid}", f"[{t}]")
+        if task is None:
+            return
+        for a, raw_annotation in enumerate(task.annotations or []):
+            aid = _name(raw_annotation, "id", a)
+            where = f"task {tid} annotation {aid}"
+            path = f"[{t}].annotations[{a}]"
+            annotation = self.check(LSAnnotation, raw_annotation, where, path)
+            if annotation is not None and not annotation.was_cancelled:
+                self.annotation(task, annotation, where, path, f"{tid}/{aid}")
+
+    def annotation(self, task: LSTask, annotation: LSAnnotation, where: str, path: str, label_prefix: str) -> None:
+        results = [(i, self.check(LSResult, raw, f"{where} result {_name(raw, 'id', i)}", f"{path}.result[{i}]"))
+                   for i, raw in enumerate(annotation.result or [])]
+        episode = task.data.episode_id if task.data is not None else None
+        texts: dict[Any, str | None] = {}
+        for i, res in results:
+            if res is not None and res.type == TEXTAREA and res.id is not None:
+                text = self.check(LSText, res.value, f"{where} result {res.id}", f"{path}.result[{i}].value")
+                texts[res.id] = text.joined() if text is not None else None
+        for i, res in results:
+            if res is None or res.type != TIMELINE:
+                continue
+            record = f"{where} region {res.id}"
+            if episode is None:
+                self.reject(record, Reason.UNKNOWN_EPISODE,
+                            "task has no data.episode_id (export tasks with `ltdata labels export-tasks`)")
+                continue
+            timeline = self.check(LSTimeline, res.value, record, f"{path}.result[{i}].value")
+            for k, raw_range in enumerate(timeline.ranges if timeline is not None else []):
+                rng = self.check(LSRange, raw_range, record, f"{path}.result[{i}].value.ranges[{k}]", Reason.BAD_RANGE)
+                if rng is not None:
+                    self.add(episode, rng, texts.get(res.id), annotation.completed_by,
+                             f"{label_prefix}/{res.id}")
 
 
 def read_export(path: Path) -> tuple[pa.Table, list[Reject]]:
-    """A Label Studio JSON export -> labels (frame unit, 0-based) and per-task rejects."""
+    """A Label Studio JSON export -> labels (frame unit, 0-based) and per-item rejects (file, record, field)."""
     try:
         tasks = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:  # RecursionError: absurdly deep nesting
         raise RejectError(STAGE, str(path), "", Reason.UNREADABLE, f"not a JSON export: {exc}") from None
     if not isinstance(tasks, list):
-        raise RejectError(STAGE, str(path), "", Reason.UNREADABLE, "expected a list of tasks (Label Studio JSON export)")
-    rows: dict[str, list[Any]] = {name: [] for name in LABEL_INPUT_SCHEMA.names}
-    rejects: list[Reject] = []
-    for t, task in enumerate(tasks):
-        if not isinstance(task, dict):
-            rejects.append(Reject(STAGE, str(path), f"task #{t}", Reason.UNREADABLE.value, "task is not an object"))
-            continue
-        task_id = task.get("id", t)
-        episode = (task.get("data") or {}).get("episode_id")
-        for a, annotation in enumerate(task.get("annotations") or []):
-            if annotation.get("was_cancelled"):
-                continue
-            texts: dict[str, str] = {}
-            for item in annotation.get("result") or []:
-                if item.get("type") == TEXTAREA and item.get("id") is not None:
-                    lines = (item.get("value") or {}).get("text") or []
-                    texts[item["id"]] = " ".join(str(x) for x in (lines if isinstance(lines, list) else [lines]))
-            for item in annotation.get("result") or []:
-                if item.get("type") != TIMELINE:
-                    continue
-                region = item.get("id")
-                record = f"task {task_id} annotation {annotation.get('id', a)} region {region}"
-                if episode is None:
-                    rejects.append(Reject(STAGE, str(path), record, Reason.UNKNOWN_EPISODE.value,
-                                          "task has no data.episode_id (export tasks with `ltdata labels export-tasks`)"))
-                    continue
-                for r in (item.get("value") or {}).get("ranges") or []:
-                    try:
-                        start, end = float(r["start"]) - 1.0, float(r["end"]) - 1.0
-                    except (KeyError, TypeError, ValueError):
-                        rejects.append(Reject(STAGE, str(path), record, Reason.BAD_RANGE.value, f"range {r!r} has no numeric start/end"))
-                        continue
-                    rows["episode_id"].append(str(episode))
-                    rows["start"].append(start)
-                    rows["end"].append(end)
-                    rows["unit"].append("frame")
-                    rows["instruction_raw"].append(texts.get(region))
-                    rows["annotator"].append(_annotator(annotation))
-                    rows["label_id"].append(f"{task_id}/{annotation.get('id', a)}/{region}")
-                    rows["source_file"].append(str(path))
-                    rows["source_row"].append(len(rows["source_row"]))
-    return pa.Table.from_pydict(rows, schema=LABEL_INPUT_SCHEMA), rejects
+        raise RejectError(STAGE, str(path), "", Reason.BAD_LABEL,
+                          f"top level is {type(tasks).__name__}; a Label Studio JSON export is a list of tasks")
+    export = _Export(path)
+    for t, raw in enumerate(tasks):
+        export.task(raw, t)
+    return pa.Table.from_pydict(export.rows, schema=LABEL_INPUT_SCHEMA), export.rejects
 
 
 def _video_fps(store: Store, episode_id: str, camera: str) -> float:

@@ -9,11 +9,15 @@ through a byte table compiled from that same rule and vectorized over the UTF-8 
 1. optional Unicode NFKC normalization (full-width letters -> ASCII, ligatures split, ...);
 2. optional lowercasing;
 3. apostrophes (' ’ ‘ ʼ) are deleted, so "don't" -> "dont" and 'the ‘red’ star' -> "the red star";
-4. every other Unicode punctuation character (category P*), control character (Cc) and the ASCII
+4. invisible format characters (category Cf: zero-width spaces and joiners, bidi controls such as
+   U+202E, soft hyphens, BOMs) are deleted: they are noise a reader never sees, and left in they
+   would make "red" and "re\u200bd" two instructions or reorder the text on screen (rule v2);
+5. every other Unicode punctuation character (category P*), control character (Cc) and the ASCII
    symbols of ``string.punctuation`` ($ + < = > ^ ` | ~) become a space, so "top-left" -> "top left";
-5. runs of whitespace (``str.split()``: ASCII and Unicode spaces) become one space; ends trimmed.
+6. runs of whitespace (``str.split()``: ASCII and Unicode spaces) become one space; ends trimmed.
 
-Nothing else changes: typos ("staryellow"), digits, letters of any script and emoji stay.
+Nothing else changes: typos ("staryellow"), digits, letters of any script and emoji stay. A spec
+recorded by an older ltdata (rule v1: step 4 not applied) is still applied as recorded.
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 # Bump when the rule above changes: checkpoints record it to refuse a mismatched cleaning.
-TEXT_RULE_VERSION = 1
+TEXT_RULE_VERSION = 2
+RULE_VERSIONS = (1, 2)  # versions a recorded spec may name (v1: format characters kept)
 _APOSTROPHES = "'’‘ʼ"
 _ASCII_SYMBOLS = "$+<=>^`|~"
 
@@ -35,11 +40,16 @@ _ASCII_SYMBOLS = "$+<=>^`|~"
 class _Table(dict):
     """str.translate table built lazily: each distinct character is classified once."""
 
+    def __init__(self, delete_format: bool):
+        super().__init__()
+        self.delete_format = delete_format
+
     def __missing__(self, code: int) -> str | None:
         ch = chr(code)
-        if ch in _APOSTROPHES:
+        category = unicodedata.category(ch)
+        if ch in _APOSTROPHES or (self.delete_format and category == "Cf"):
             out = ""
-        elif ch in _ASCII_SYMBOLS or unicodedata.category(ch)[0] == "P" or unicodedata.category(ch) == "Cc":
+        elif ch in _ASCII_SYMBOLS or category[0] == "P" or category == "Cc":
             out = " "
         else:
             out = None
@@ -47,7 +57,7 @@ class _Table(dict):
         return self[code]
 
 
-_TABLE = _Table()
+_TABLES = {1: _Table(delete_format=False), 2: _Table(delete_format=True)}
 
 
 def cleaning_spec(nfkc: bool, lowercase: bool) -> dict[str, Any]:
@@ -55,12 +65,12 @@ def cleaning_spec(nfkc: bool, lowercase: bool) -> dict[str, Any]:
     return {"rule": "strip_punctuation_whitespace", "version": TEXT_RULE_VERSION, "nfkc": nfkc, "lowercase": lowercase}
 
 
-def _clean_one(text: str, nfkc: bool, lowercase: bool) -> str:
+def _clean_one(text: str, nfkc: bool, lowercase: bool, version: int = TEXT_RULE_VERSION) -> str:
     if nfkc:
         text = unicodedata.normalize("NFKC", text)
     if lowercase:
         text = text.lower()
-    return " ".join(text.translate(_TABLE).split())
+    return " ".join(text.translate(_TABLES[version]).split())
 
 
 _SEP = b"\xff"  # never in UTF-8 text: separates the strings of a batch in one buffer
@@ -109,9 +119,11 @@ def _clean_bytes(values: pa.Array, nfkc: bool, lowercase: bool) -> pa.Array:
     return pa.Array.from_buffers(pa.large_string(), n, [None, pa.py_buffer(offsets), pa.py_buffer(b[~is_sep].tobytes())]).cast(pa.string())
 
 
-def clean_encoded(values: pa.Array | pa.ChunkedArray, *, nfkc: bool = False, lowercase: bool = False) -> tuple[pa.DictionaryArray, pa.DictionaryArray]:
+def clean_encoded(values: pa.Array | pa.ChunkedArray, *, nfkc: bool = False, lowercase: bool = False,
+                  version: int = TEXT_RULE_VERSION) -> tuple[pa.DictionaryArray, pa.DictionaryArray]:
     """(raw, cleaned) as dictionary arrays sharing their indices: each distinct string cleaned once,
-    vectorized for ASCII ones. The cleaned dictionary may repeat a value (two raw texts, one cleaning)."""
+    vectorized for ASCII ones (no ASCII character is a format character, so the byte table is the
+    same for every rule version). The cleaned dictionary may repeat a value (two raw texts, one cleaning)."""
     if isinstance(values, pa.ChunkedArray):
         values = values.combine_chunks()
     if values.type != pa.string():
@@ -121,16 +133,18 @@ def clean_encoded(values: pa.Array | pa.ChunkedArray, *, nfkc: bool = False, low
     cleaned = _clean_bytes(distinct, nfkc, lowercase)
     other = np.flatnonzero(~pc.string_is_ascii(distinct).to_numpy(zero_copy_only=False))
     if other.size:  # NFKC and the full Unicode classes: the rule itself, per distinct non-ASCII string
-        slow = pa.array([_clean_one(t, nfkc, lowercase) for t in distinct.take(pa.array(other)).to_pylist()], pa.string())
+        slow = pa.array([_clean_one(t, nfkc, lowercase, version) for t in distinct.take(pa.array(other)).to_pylist()],
+                        pa.string())
         pick = np.arange(len(distinct))
         pick[other] = len(distinct) + np.arange(other.size)
         cleaned = pa.concat_arrays([cleaned, slow]).take(pa.array(pick))
     return raw, pa.DictionaryArray.from_arrays(raw.indices, cleaned)
 
 
-def clean_array(values: pa.Array | pa.ChunkedArray, *, nfkc: bool = False, lowercase: bool = False) -> pa.Array:
+def clean_array(values: pa.Array | pa.ChunkedArray, *, nfkc: bool = False, lowercase: bool = False,
+                version: int = TEXT_RULE_VERSION) -> pa.Array:
     """Clean every string (see ``clean_encoded``); nulls stay null."""
-    cleaned = clean_encoded(values, nfkc=nfkc, lowercase=lowercase)[1]
+    cleaned = clean_encoded(values, nfkc=nfkc, lowercase=lowercase, version=version)[1]
     return pc.take(cleaned.dictionary, cleaned.indices)
 
 
@@ -140,9 +154,12 @@ def clean_text(text: str, *, nfkc: bool = False, lowercase: bool = False) -> str
 
 
 def clean_with_spec(values: pa.Array | pa.ChunkedArray, spec: dict[str, Any]) -> pa.Array:
-    """Clean with a recorded spec (from the store or a checkpoint); refuses an unknown rule version."""
+    """Clean with a recorded spec (from the store or a checkpoint), by the rule version it names;
+    refuses a version this ltdata does not know."""
     from ..errors import LtdataError
 
-    if spec.get("version") != TEXT_RULE_VERSION:
-        raise LtdataError(f"text cleaning rule v{spec.get('version')} was recorded; this ltdata applies v{TEXT_RULE_VERSION}")
-    return clean_array(values, nfkc=bool(spec.get("nfkc")), lowercase=bool(spec.get("lowercase")))
+    version = spec.get("version")
+    if version not in RULE_VERSIONS:
+        raise LtdataError(f"text cleaning rule v{version} was recorded; this ltdata applies "
+                          f"v{', v'.join(map(str, RULE_VERSIONS))}")
+    return clean_array(values, nfkc=bool(spec.get("nfkc")), lowercase=bool(spec.get("lowercase")), version=version)

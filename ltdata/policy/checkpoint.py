@@ -7,6 +7,12 @@ A checkpoint directory holds:
   train_state.pt     optimizer, counters and RNG state, only for `ltdata train --resume`
 Everything a running policy needs is in the first two files; frozen text towers stay where they
 are (a CLIP directory or the MiniLM package) and are named by the spec.
+
+Nothing read from a checkpoint can run code: weights are safetensors, metadata JSON, and
+train_state.pt holds only tensors and plain containers (the optimizer's state dict, counters, RNG
+states as uint8 tensors), so it is read with ``torch.load(weights_only=True)``, and only after
+policy.json's fingerprint matched the run that resumes. A pickle that names any other object is
+refused by torch's restricted unpickler before anything in it is called.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ import numpy as np
 import torch
 
 from ..config import parse_dataclass
-from ..errors import LtdataError
+from ..errors import InputError, LtdataError
 from ..schema import SIM_RGB
 from ..store import atomic_write_json, new_tmp_dir, replace_dir
 from .lava import Lava, LavaConfig
@@ -98,22 +104,50 @@ def read_meta(path: Path) -> PolicyMeta:
 
 
 def load_weights(path: Path, model: Lava, text: TextEncoder) -> None:
+    from safetensors import SafetensorError
     from safetensors.torch import load_file
 
     file = path / WEIGHTS
     if not file.is_file():
         raise LtdataError(f"{path}: checkpoint has no {WEIGHTS}")
-    tensors = load_file(str(file))
-    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-    if text.trainable:
-        text.load_state_dict({k[5:]: v for k, v in tensors.items() if k.startswith("text.")})
+    try:
+        tensors = load_file(str(file))
+        model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        if text.trainable:
+            text.load_state_dict({k[5:]: v for k, v in tensors.items() if k.startswith("text.")})
+    except (SafetensorError, RuntimeError) as exc:  # a damaged file, or weights of another model shape
+        raise InputError(f"{file}: cannot load the weights: {str(exc).splitlines()[0]}") from None
 
 
-def load_train_state(path: Path) -> dict[str, Any]:
+TRAIN_STATE_KEYS = {"optimizer": dict, "step": int, "epoch": int, "batch_in_epoch": int, "torch_rng": torch.Tensor,
+                    "fingerprint": str}
+
+
+def load_train_state(path: Path, fingerprint: str) -> dict[str, Any]:
+    """The resume state of the checkpoint at `path`, for a run whose setup has `fingerprint`.
+
+    policy.json's fingerprint is compared first; train_state.pt is then read with the restricted
+    unpickler (weights_only=True), and its shape checked, so a crafted file is refused, never run."""
+    meta = read_meta(path)
+    if meta.fingerprint != fingerprint:
+        raise LtdataError(f"{path}: trained with another config or dataset; resume needs the same model, "
+                          "data and optimizer settings (--steps and logging may change)")
     file = path / TRAIN_STATE
     if not file.is_file():
         raise LtdataError(f"{path}: no {TRAIN_STATE}; this checkpoint cannot resume training")
-    return torch.load(file, map_location="cpu", weights_only=False)
+    try:
+        state = torch.load(file, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, EOFError ... for bad files
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{file}: refused: not a plain tensor state file ({first:.200})") from None
+    if not isinstance(state, dict):
+        raise InputError(f"{file}: refused: holds a {type(state).__name__}, not the resume state")
+    bad = [k for k, kind in TRAIN_STATE_KEYS.items() if not isinstance(state.get(k), kind)]
+    if bad:
+        raise InputError(f"{file}: refused: missing or mistyped field(s) {', '.join(bad)}")
+    if state["fingerprint"] != fingerprint or state["step"] != meta.step:
+        raise InputError(f"{file}: does not belong to the checkpoint beside it (fingerprint or step differ)")
+    return state
 
 
 class LavaPolicy:

@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from ..errors import LtdataError
+from ..errors import InputError
 from ..schema import ACTION, LEROBOT_TASK, lerobot_image_key
 from ..store import atomic_write_bytes
 
@@ -92,17 +92,17 @@ def window_indices(step: int, history: int) -> list[int]:
 
 def _read_json(path: Path, what: str) -> dict[str, Any]:
     if not path.is_file():
-        raise LtdataError(f"{path}: missing; {what}")
+        raise InputError(f"{path}: missing; {what}")
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as exc:
-        raise LtdataError(f"{path}: not valid JSON ({exc})") from None
+        raise InputError(f"{path}: not valid JSON ({exc})") from None
 
 
 def _parquet_files(folder: Path) -> list[Path]:
     files = sorted(folder.glob("chunk-*/file-*.parquet"))
     if not files:
-        raise LtdataError(f"{folder}: no chunk-*/file-*.parquet files")
+        raise InputError(f"{folder}: no chunk-*/file-*.parquet files")
     return files
 
 
@@ -119,16 +119,16 @@ class LeRobotDatasetInfo:
         self.info = _read_json(self.root / "meta" / "info.json", "not a LeRobot v3.0 dataset (meta/info.json)")
         version = str(self.info.get("codebase_version", ""))
         if not version.startswith("v3"):
-            raise LtdataError(f"{self.root / 'meta/info.json'}: codebase_version {version!r}; this loader reads v3.0")
+            raise InputError(f"{self.root / 'meta/info.json'}: codebase_version {version!r}; this loader reads v3.0")
         self.fps = float(self.info["fps"])
         features: dict[str, Any] = self.info.get("features", {})
         self.camera_key = self._camera_key(features, camera)
         if features[self.camera_key].get("dtype") != "video":
-            raise LtdataError(f"{self.root / 'meta/info.json'}: feature {self.camera_key!r} is stored as "
+            raise InputError(f"{self.root / 'meta/info.json'}: feature {self.camera_key!r} is stored as "
                               f"{features[self.camera_key].get('dtype')!r}; only video cameras are read")
         self.action_key = ACTION.lerobot
         if self.action_key not in features:
-            raise LtdataError(f"{self.root / 'meta/info.json'}: no {self.action_key!r} feature; features: {sorted(features)}")
+            raise InputError(f"{self.root / 'meta/info.json'}: no {self.action_key!r} feature; features: {sorted(features)}")
         self.action_dim = int(np.prod(features[self.action_key]["shape"]))
         height, width = features[self.camera_key]["shape"][:2]
         self.video_size = (int(height), int(width))
@@ -144,10 +144,10 @@ class LeRobotDatasetInfo:
         if camera:
             key = camera if camera.startswith(prefix) else lerobot_image_key(camera)
             if key not in features:
-                raise LtdataError(f"{where}: no camera feature {key!r}; cameras: {cameras or 'none'}")
+                raise InputError(f"{where}: no camera feature {key!r}; cameras: {cameras or 'none'}")
             return key
         if len(cameras) != 1:
-            raise LtdataError(f"{where}: {'no camera feature (observation.images.*)' if not cameras else 'several cameras ' + str(cameras)}"
+            raise InputError(f"{where}: {'no camera feature (observation.images.*)' if not cameras else 'several cameras ' + str(cameras)}"
                               f"{'' if not cameras else '; pick one with camera = NAME'}")
         return cameras[0]
 
@@ -156,17 +156,17 @@ class LeRobotDatasetInfo:
         stats = _read_json(path, "the action normalization needs the dataset's statistics (meta/stats.json)")
         entry = stats.get(self.action_key, {})
         if "mean" not in entry or "std" not in entry:
-            raise LtdataError(f"{path}: no mean/std for {self.action_key!r}; recompute the dataset statistics")
+            raise InputError(f"{path}: no mean/std for {self.action_key!r}; recompute the dataset statistics")
         mean = np.asarray(entry["mean"], dtype=np.float64).reshape(-1)
         std = np.asarray(entry["std"], dtype=np.float64).reshape(-1)
         if mean.shape != (self.action_dim,) or std.shape != (self.action_dim,) or not np.all(np.isfinite([mean, std])):
-            raise LtdataError(f"{path}: {self.action_key!r} mean/std must be {self.action_dim} finite numbers")
+            raise InputError(f"{path}: {self.action_key!r} mean/std must be {self.action_dim} finite numbers")
         return ActionStats(tuple(mean.tolist()), tuple(std.tolist()))
 
     def _tasks(self) -> list[str]:
         path = self.root / "meta" / "tasks.parquet"
         if not path.is_file():
-            raise LtdataError(f"{path}: missing; the instructions (tasks) are needed")
+            raise InputError(f"{path}: missing; the instructions (tasks) are needed")
         table = pq.read_table(path)
         names = table.column(LEROBOT_TASK) if LEROBOT_TASK in table.column_names else table.column(table.column_names[-1])
         order = np.asarray(table.column("task_index").to_numpy())
@@ -184,7 +184,7 @@ class LeRobotDatasetInfo:
             table = pq.read_table(path)
             missing = [c for c in cols if c not in table.column_names]
             if missing:
-                raise LtdataError(f"{path}: missing episode column(s) {missing}")
+                raise InputError(f"{path}: missing episode column(s) {missing}")
             for row in table.select(cols).to_pylist():
                 video = self.root / self.info["video_path"].format(
                     video_key=cam, chunk_index=row[cols[3]], file_index=row[cols[4]])
@@ -200,7 +200,7 @@ class LeRobotDatasetInfo:
             names = pq.read_schema(path).names
             missing = [c for c in cols if c not in names]
             if missing:
-                raise LtdataError(f"{path}: missing column(s) {missing}")
+                raise InputError(f"{path}: missing column(s) {missing}")
             parts.append(pq.read_table(path, columns=cols))
         table = pa.concat_tables(parts)
         index = np.asarray(table.column("index").to_numpy())
@@ -211,7 +211,7 @@ class LeRobotDatasetInfo:
         self.task_index = np.asarray(table.column("task_index").to_numpy(), dtype=np.int64)[order]
         if not np.all(np.isfinite(self.actions)):
             bad = int(index[order][np.flatnonzero(~np.isfinite(self.actions).all(1))[0]])
-            raise LtdataError(f"{self.root / 'data'}: non-finite action at index {bad}")
+            raise InputError(f"{self.root / 'data'}: non-finite action at index {bad}")
 
     def rows(self, ep: Episode) -> slice:
         start = ep.from_index if self._row_of_index is None else self._row_of_index[ep.from_index]
@@ -242,7 +242,7 @@ class LeRobotDatasetInfo:
             try:
                 start, stop = (int(v) for v in part.split(":"))
             except ValueError:
-                raise LtdataError(f"{self.root / 'meta/info.json'}: splits.{name} = {spec!r}; expected 'START:STOP'") from None
+                raise InputError(f"{self.root / 'meta/info.json'}: splits.{name} = {spec!r}; expected 'START:STOP'") from None
             ids.update(range(start, stop))
         return ids
 
@@ -275,9 +275,9 @@ def decode_episode(ds: LeRobotDatasetInfo, ep: Episode, height: int, width: int)
                 out[k] = frame.to_ndarray(format="rgb24", width=width, height=height)
                 filled[k] = True
     except (av.error.FFmpegError, OSError) as exc:
-        raise LtdataError(f"{ep.video}: cannot decode episode {ep.index}: {exc}") from None
+        raise InputError(f"{ep.video}: cannot decode episode {ep.index}: {exc}") from None
     if not filled.all():
-        raise LtdataError(f"{ep.video}: episode {ep.index} has {int(filled.sum())} of {ep.length} frames from "
+        raise InputError(f"{ep.video}: episode {ep.index} has {int(filled.sum())} of {ep.length} frames from "
                           f"t={ep.from_timestamp:.3f} s")
     return out
 
@@ -311,7 +311,7 @@ class WindowStream(IterableDataset):
                  image_size: tuple[int, int], history: int):
         super().__init__()
         if not episodes:
-            raise LtdataError(f"{ds.root}: no episodes in the {'training' if train else 'validation'} split")
+            raise InputError(f"{ds.root}: no episodes in the {'training' if train else 'validation'} split")
         self.ds, self.episodes, self.cfg, self.train = ds, episodes, cfg, train
         self.image_size, self.history = image_size, history
         self.epoch = 0

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..extras import require_extra
 from ..schema import ACTION, EFFECTOR, EFFECTOR_TARGET, LEROBOT_TASK, lerobot_image_key
 
 GOALS = {"move to the left side": (0.0, -1.0), "move to the right side": (0.0, 1.0),
@@ -45,7 +46,7 @@ def _render(pos: np.ndarray, spec: ToySpec) -> np.ndarray:
 def write_toy_dataset(root: str | Path, spec: ToySpec | None = None) -> Path:
     """Write the dataset at `root` (must not exist) and return it."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    LeRobotDataset = require_extra("lerobot.datasets.lerobot_dataset", "lerobot", "the toy dataset").LeRobotDataset
 
     spec = spec or ToySpec()
     rng = np.random.default_rng(spec.seed)

@@ -1,14 +1,14 @@
 """The LAVA training loop: Adam, MSE on z-scored actions, validation, checkpoints, resume, curves.
 
 A run directory holds checkpoints/step_NNNNNN/ (and checkpoints/last, the newest), metrics.jsonl
-(one row per logged step, per validation and per in-simulator evaluation) and learning_curve.png. `resume` continues from
+(one row every log_every steps, per validation and per in-simulator evaluation, appended as it
+happens), tensorboard/ event files and learning_curve.png. `resume` continues from
 checkpoints/last with the same optimizer, counters, RNG and data order, so a resumed run ends
 with the weights an uninterrupted one would have (on CPU, where kernels are deterministic).
 """
 
 from __future__ import annotations
 
-import json
 import time
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
@@ -16,17 +16,20 @@ from pathlib import Path
 from typing import Any, Callable, Literal
 
 import numpy as np
-import torch
 
 from ..config import load_toml_dataclass
 from ..errors import LtdataError
+from ..extras import require_extra, torch
 from ..store import atomic_write_bytes, fingerprint
 from .checkpoint import PolicyMeta, load_train_state, load_weights, save_checkpoint
 from .lava import Lava, LavaConfig
 from .loader import LeRobotDatasetInfo, LoaderConfig, WindowStream, make_loader
+from .metrics import METRICS_FILE, MetricsLog, read_metrics
 from .text_encoders import FrozenTextEncoder, TextEncoder, TextEncoderSpec, build_text_encoder, clean_instruction, default_cleaning
 
 Switch = Literal["auto", "on", "off"]
+# TrainConfig keys a resumed run may change: they touch neither the weights nor the data order
+RESUMABLE = ("steps", "sim_eval", "log_every", "tensorboard", "wandb_project")
 
 
 @dataclass
@@ -52,9 +55,11 @@ class TrainConfig:
     grad_accum: int = 1
     lr: float = 1e-3
     val_every: int = 200  # steps; 0 = only at the end
-    val_batches: int = 0  # 0 = the whole validation split
+    val_batches: int = 20  # batches per validation: the same bounded sample each time; 0 = the whole split
     checkpoint_every: int = 500
-    log_every: int = 10
+    log_every: int = 10  # steps between log lines and metrics.jsonl rows (mean loss, samples/s, ETA)
+    tensorboard: bool = True  # event files in OUT/tensorboard (the tensorboard package, `train` extra)
+    wandb_project: str = ""  # "" = off; else log to this W&B project when the wandb package is installed
     device: str = "auto"  # auto | cpu | cuda[:N]
     amp: Switch = "auto"  # bf16 autocast; auto = on with CUDA
     compile: Switch = "auto"  # torch.compile; auto = on with CUDA
@@ -121,7 +126,7 @@ class Trainer:
         self.step, self.epoch, self.batch_in_epoch = 0, 0, 0
         if cfg.sim_eval.every:
             self._check_sim_eval()
-        settings = {k: v for k, v in cfg.to_dict().items() if k not in ("steps", "sim_eval")}  # a resume may change these
+        settings = {k: v for k, v in cfg.to_dict().items() if k not in RESUMABLE}  # a resume may change these
         self.fingerprint = fingerprint({"train": settings, "dataset": str(self.ds.root)}, [self.ds.fingerprint()])
 
     # ------------------------------------------------------------------ pieces
@@ -158,12 +163,9 @@ class Trainer:
         return total / max(n, 1)
 
     def _check_sim_eval(self) -> None:
-        try:
-            import pybullet  # noqa: F401
+        require_extra("pybullet", "sim", "sim_eval.every (evaluation in the simulator)")
+        from ..sim.tasks import check_families
 
-            from ..sim.tasks import check_families
-        except ImportError as exc:
-            raise LtdataError(f"sim_eval.every needs the simulator: pip install 'ltdata[sim]' ({exc})") from None
         check_families(self.cfg.sim_eval.families)
         if self.cfg.sim_eval.episodes < 1 or self.cfg.sim_eval.max_steps < 1:
             raise LtdataError("sim_eval: episodes and max_steps must be at least 1")
@@ -186,6 +188,7 @@ class Trainer:
                           fingerprint=self.fingerprint)
 
     def save(self) -> Path:
+        # Tensors and plain containers only (RNG states are uint8 tensors): loadable with weights_only=True.
         state = {"optimizer": self.optimizer.state_dict(), "step": self.step, "epoch": self.epoch,
                  "batch_in_epoch": self.batch_in_epoch, "torch_rng": torch.get_rng_state(),
                  "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
@@ -197,16 +200,16 @@ class Trainer:
 
     def resume(self) -> None:
         last = self.out / "checkpoints" / "last"
-        state = load_train_state(last)
-        if state["fingerprint"] != self.fingerprint:
-            raise LtdataError(f"{last}: trained with another config or dataset; resume needs the same "
-                              "settings (only --steps may change)")
+        state = load_train_state(last, self.fingerprint)  # fingerprint first, then a restricted load
         load_weights(last, self.model, self.text)
-        self.optimizer.load_state_dict(state["optimizer"])
+        try:
+            self.optimizer.load_state_dict(state["optimizer"])
+            torch.set_rng_state(state["torch_rng"])
+            if state.get("cuda_rng") is not None and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(state["cuda_rng"])
+        except (ValueError, KeyError, TypeError, RuntimeError) as exc:
+            raise LtdataError(f"{last}: the optimizer or RNG state does not fit this run: {exc}") from None
         self.step, self.epoch, self.batch_in_epoch = state["step"], state["epoch"], state["batch_in_epoch"]
-        torch.set_rng_state(state["torch_rng"])
-        if state["cuda_rng"] is not None and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(state["cuda_rng"])
 
     # ------------------------------------------------------------------ loop
     def batches(self):
@@ -223,19 +226,35 @@ class Trainer:
                 yield batch
             self.epoch, self.batch_in_epoch = self.epoch + 1, 0
 
-    def run(self, resume: bool = False, on_step: Callable[[int, int, float], None] | None = None) -> TrainResult:
+    def run(self, resume: bool = False, on_step: Callable[[int, int, float], None] | None = None,
+            on_row: Callable[[dict[str, Any]], None] | None = None,
+            say: Callable[[str], None] | None = None) -> TrainResult:
+        """Train to `cfg.steps`; every metrics row (train every log_every steps, validation every val_every,
+        simulator evaluations) goes to metrics.jsonl at once, to TensorBoard/W&B and to `on_row`."""
         cfg = self.cfg
         self.out.mkdir(parents=True, exist_ok=True)
-        metrics_path = self.out / "metrics.jsonl"
         if resume:
             self.resume()
-        rows = [r for r in _read_metrics(metrics_path) if r["step"] <= self.step] if resume else []
+        kept = [r for r in read_metrics(self.out / METRICS_FILE) if r["step"] <= self.step] if resume else []
+        log = MetricsLog(self.out, kept, tensorboard=cfg.tensorboard, wandb_project=cfg.wandb_project,
+                         config=cfg.to_dict(), on_row=on_row, say=say)
+        try:
+            self._loop(log, on_step)
+        finally:
+            log.close()
+        last = {k: next((r[k] for r in reversed(log.rows) if k in r), None)
+                for k in ("train_loss", "val_loss", "samples_per_s")}
+        return TrainResult(self.out, self.out / "checkpoints" / "last", self.step,
+                           float("nan") if last["train_loss"] is None else last["train_loss"], last["val_loss"],
+                           last["samples_per_s"] or 0.0)
+
+    def _loop(self, log: MetricsLog, on_step: Callable[[int, int, float], None] | None) -> None:
+        cfg = self.cfg
         self.model.train()
         self.text.train()
         stream = self.batches()
-        loss_sum, loss_n, samples, t0 = 0.0, 0, 0, time.perf_counter()
-        paused = 0.0  # seconds spent validating, evaluating and saving: not training throughput
-        last_loss, val_loss = float("nan"), None
+        first_step, t_start = self.step, time.perf_counter()
+        window = _Window()
         while self.step < cfg.steps:
             self.optimizer.zero_grad(set_to_none=True)
             step_loss = 0.0
@@ -244,42 +263,44 @@ class Trainer:
                 loss = self.loss(batch)
                 (loss / cfg.grad_accum).backward()
                 step_loss += float(loss.detach()) / cfg.grad_accum
-                samples += len(batch["action"])
+                window.samples += len(batch["action"])
             self.optimizer.step()
             self.step += 1
-            loss_sum, loss_n, last_loss = loss_sum + step_loss, loss_n + 1, step_loss
+            window.loss_sum, window.steps = window.loss_sum + step_loss, window.steps + 1
             if on_step:
                 on_step(self.step, cfg.steps, step_loss)
             if self.step % cfg.log_every == 0 or self.step == cfg.steps:
-                rate = samples / max(time.perf_counter() - t0 - paused, 1e-9)
-                rows.append({"step": self.step, "train_loss": loss_sum / loss_n, "samples_per_s": rate})
-                loss_sum, loss_n = 0.0, 0
+                per_step = (time.perf_counter() - t_start) / (self.step - first_step)  # pauses included: a true ETA
+                log.add({"step": self.step, "train_loss": window.loss_sum / window.steps,
+                         "samples_per_s": window.rate(), "eta_s": round(per_step * (cfg.steps - self.step), 1)})
+                window = _Window()
             pause_start = time.perf_counter()
             if (cfg.val_every and self.step % cfg.val_every == 0) or self.step == cfg.steps:
                 val_loss = self.validate()
                 if val_loss is not None:
-                    rows.append({"step": self.step, "val_loss": val_loss})
+                    log.add({"step": self.step, "val_loss": val_loss})
             sim_due = bool(cfg.sim_eval.every) and self.step % cfg.sim_eval.every == 0
             if sim_due or self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
                 path = self.save()
                 if sim_due:
-                    rows.append({"step": self.step, **self.sim_evaluate(path)})
-                _write_metrics(metrics_path, rows)
-                plot_learning_curve(rows, self.out / "learning_curve.png")
-            paused += time.perf_counter() - pause_start
+                    log.add({"step": self.step, **self.sim_evaluate(path)})
+                plot_learning_curve(log.rows, self.out / "learning_curve.png")
+            window.paused += time.perf_counter() - pause_start
         stream.close()
-        rate = samples / max(time.perf_counter() - t0 - paused, 1e-9)
-        return TrainResult(self.out, self.out / "checkpoints" / "last", self.step, last_loss, val_loss, rate)
 
 
-def _read_metrics(path: Path) -> list[dict[str, Any]]:
-    if not path.is_file():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+@dataclass
+class _Window:
+    """The steps since the last log row: their mean loss and training throughput (pauses excluded)."""
 
+    loss_sum: float = 0.0
+    steps: int = 0
+    samples: int = 0
+    paused: float = 0.0  # seconds spent validating, evaluating and saving
+    t0: float = field(default_factory=time.perf_counter)
 
-def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
-    atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in rows).encode())
+    def rate(self) -> float:
+        return round(self.samples / max(time.perf_counter() - self.t0 - self.paused, 1e-9), 1)
 
 
 def plot_learning_curve(rows: list[dict[str, Any]], path: Path) -> None:
@@ -318,5 +339,7 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path) -> None:
 
 
 def train(dataset: str | Path, out: str | Path, cfg: TrainConfig | None = None, *, resume: bool = False,
-          on_step: Callable[[int, int, float], None] | None = None) -> TrainResult:
-    return Trainer(dataset, out, cfg or TrainConfig()).run(resume=resume, on_step=on_step)
+          on_step: Callable[[int, int, float], None] | None = None,
+          on_row: Callable[[dict[str, Any]], None] | None = None,
+          say: Callable[[str], None] | None = None) -> TrainResult:
+    return Trainer(dataset, out, cfg or TrainConfig()).run(resume=resume, on_step=on_step, on_row=on_row, say=say)

@@ -128,10 +128,9 @@ class RealSenseCamera(ThreadedCamera):
         self._pipe = None
 
     def _open(self) -> None:
-        try:
-            import pyrealsense2 as rs
-        except ImportError:
-            raise LtdataError("--camera realsense needs pyrealsense2: pip install 'ltdata[robot]'") from None
+        from ..extras import require_extra
+
+        rs = require_extra("pyrealsense2", "robot", "--camera realsense")
         self._rs = rs
         config = rs.config()
         if self.bag:

@@ -4,28 +4,32 @@ Command language (terminal lines; the web page sends the same commands as JSON):
   some text               instruction for every robot
   @NAME some text         instruction for one robot
   /stop [NAME]            hold and stop following the policy    /resume [NAME]   follow it again
-  /estop [NAME]  or  !    emergency stop (then /clear NAME, confirmed, and /resume)
+  /estop  or  !           emergency stop of EVERY robot (a name is ignored; then /clear NAME, confirmed,
+                          and /resume)
   /clear NAME             clean_error + re-enable, after a y/N confirmation
   /status   /prompt (a new long-horizon prompt)   /quit
 Ctrl-C in the terminal is the keyboard e-stop: every arm stops, then the session ends.
 The web page: live camera per robot, instruction box (all or one robot), stop and e-stop buttons,
-Escape = e-stop, arrow keys / WASD drive the arm when teleoperation is on.
+Escape = e-stop, arrow keys / WASD drive the arm when teleoperation is on. It is served on 127.0.0.1
+behind ltdata/web (session token, Host/Origin checks, JSON only, bounded bodies); its e-stop reads no
+body, so nothing a request carries can keep it from stopping every robot.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import sys
 import threading
 from dataclasses import dataclass
 from fractions import Fraction
-from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any, Callable, TextIO
 
 import numpy as np
 
 from ..errors import LtdataError
+from ..web.security import BadRequest, json_object
+from ..web.server import LocalServer
 from .runner import Event, Session
 
 
@@ -91,7 +95,7 @@ class Operator:
         elif cmd.verb == "resume":
             return "; ".join(s.resume(cmd.robot))
         elif cmd.verb == "estop":
-            s.emergency_stop(cmd.robot)
+            return s.emergency_stop(source).message()
         elif cmd.verb == "clear":
             return s.clear(cmd.robot, confirmed)
         elif cmd.verb == "status":
@@ -166,14 +170,16 @@ button.stop{background:#c00;color:#fff;font-weight:bold}</style></head><body>
 <h3>ltdata run</h3><div id="prompt"></div>
 <form id="f"><select id="who"><option value="all">all robots</option></select>
 <input id="text" size="60" placeholder="instruction" autofocus><button>send</button>
-<button type="button" class="stop" onclick="cmd('estop',{robot:who.value})">E-STOP (Esc)</button>
+<button type="button" class="stop" onclick="cmd('estop',{})">E-STOP all (Esc)</button>
 <button type="button" onclick="cmd('stop',{robot:who.value})">stop</button>
 <button type="button" onclick="cmd('resume',{robot:who.value})">resume</button></form>
 <div id="robots"></div><div id="log"></div>
 <script>
 const who=document.getElementById('who'), robots=document.getElementById('robots');
-async function cmd(verb, body){const r=await fetch('/api/'+verb,{method:'POST',body:JSON.stringify(body)});
- const j=await r.json(); if(j.error) alert(j.error); return j;}
+async function cmd(verb, body){const r=await fetch('/api/'+verb,{method:'POST',body:JSON.stringify(body),
+  headers:{'Content-Type':'application/json'}});
+ const j=await r.json(); if(j.error) alert(j.error);
+ else if(j.reply && verb!=='teleop') console.log(j.reply); return j;}
 document.getElementById('f').onsubmit=e=>{e.preventDefault();const t=document.getElementById('text');
  cmd('instruct',{robot:who.value,text:t.value}); t.value='';};
 function clearErr(n){ if(confirm('clean_error and re-enable '+n+'? The arm may move on resume.')) cmd('clear',{robot:n,confirm:true}); }
@@ -181,79 +187,49 @@ const keys={ArrowUp:[-1,0],KeyW:[-1,0],ArrowDown:[1,0],KeyS:[1,0],ArrowLeft:[0,-
 let held=new Set(), teleop=false;
 function drive(){ if(!teleop) return; let v=[0,0]; held.forEach(k=>{v[0]+=keys[k][0];v[1]+=keys[k][1];});
  cmd('teleop',{robot:who.value,vx:v[0],vy:v[1]}); }
-document.addEventListener('keydown',e=>{ if(e.key==='Escape'){cmd('estop',{robot:'all'});return;}
+document.addEventListener('keydown',e=>{ if(e.key==='Escape'){cmd('estop',{});return;}
  if(teleop && keys[e.code] && document.activeElement.id!=='text'){held.add(e.code);e.preventDefault();} });
 document.addEventListener('keyup',e=>{ held.delete(e.code); });
 setInterval(drive,100);
-async function tick(){ const s=await (await fetch('/api/status')).json(); teleop=s.teleop;
+function robotBox(name){ const d=document.createElement('div'); d.className='robot';
+ const b=document.createElement('b'); b.textContent=name; const img=document.createElement('img');
+ const st=document.createElement('div'); st.className='st'; const c=document.createElement('button');
+ c.textContent='clear error'; c.onclick=()=>clearErr(name); d.append(b,document.createElement('br'),img,st,c);
+ robots.appendChild(d); const o=document.createElement('option'); o.value=o.textContent=name; who.appendChild(o);
+ return d; }
+const boxes={};
+async function tick(){ const r=await fetch('/api/status'); if(!r.ok){document.getElementById('log').textContent=
+  'console refused: '+(await r.json()).error; return;} const s=await r.json(); teleop=s.teleop;
  document.getElementById('prompt').textContent = s.prompt ? 'prompt: '+s.prompt : '';
- for(const r of s.robots){ let d=document.getElementById('r_'+r.name);
-  if(!d){ d=document.createElement('div'); d.className='robot'; d.id='r_'+r.name;
-   d.innerHTML='<b>'+r.name+'</b><br><img><div class="st"></div><button onclick="clearErr(\\''+r.name+'\\')">clear error</button>';
-   robots.appendChild(d); const o=document.createElement('option'); o.value=o.textContent=r.name; who.appendChild(o); }
-  d.querySelector('img').src='/frame/'+r.name+'.jpg?'+Date.now();
-  d.querySelector('.st').textContent=(r.halt||'running')+(r.holding?' (holding)':'')+(r.dry_run?' DRY-RUN':'')+
-   (r.fault?' FAULT '+r.fault:'')+' | '+r.instruction+' | target '+r.target+' | delta '+r.last_delta; }
+ for(const r of s.robots){ const d=boxes[r.name]||(boxes[r.name]=robotBox(r.name));
+  d.querySelector('img').src='/frame/'+encodeURIComponent(r.name)+'.jpg?'+Date.now();
+  d.querySelector('.st').textContent=(r.halt||'running')+(r.reason?' ('+r.reason+')':'')+(r.holding?' (holding)':'')+
+   (r.dry_run?' DRY-RUN':'')+(r.fault?' FAULT '+r.fault:'')+' | '+r.instruction+' | target '+r.target+
+   ' | delta '+r.last_delta; }
  document.getElementById('log').textContent=s.events.join('\\n'); }
 setInterval(tick,200);
 </script></body></html>"""
 
+ESTOP_PATH = "/api/estop"
+
 
 class WebConsole:
-    """The console as a local web page (stdlib http.server, bound to localhost by default)."""
+    """The console as a local web page on `server` (bound already: see ltdata/web/server.py)."""
 
-    def __init__(self, operator: Operator, host: str = "127.0.0.1", port: int = 8765):
+    def __init__(self, operator: Operator, server: LocalServer):
         self.operator = operator
+        self.server = server
         self._recent: list[str] = []
         operator.session.events.listen(self._keep)
-        console = self
 
-        class Handler(BaseHTTPRequestHandler):
-            def log_message(self, *args: Any) -> None:  # requests are not events
-                pass
+    @property
+    def url(self) -> str:
+        return self.server.url
 
-            def _send(self, code: int, body: bytes, ctype: str) -> None:
-                self.send_response(code)
-                self.send_header("Content-Type", ctype)
-                self.send_header("Content-Length", str(len(body)))
-                self.send_header("Cache-Control", "no-store")
-                self.end_headers()
-                self.wfile.write(body)
-
-            def _json(self, obj: Any, code: int = 200) -> None:
-                self._send(code, json.dumps(obj).encode(), "application/json")
-
-            def do_GET(self) -> None:  # noqa: N802 - http.server's naming
-                path = self.path.split("?")[0]
-                if path == "/":
-                    self._send(200, PAGE.encode(), "text/html; charset=utf-8")
-                elif path == "/api/status":
-                    self._json(console.status())
-                elif path.startswith("/frame/") and path.endswith(".jpg"):
-                    robot = console.operator.session.robots.get(path[len("/frame/"):-4])
-                    frame = robot.camera.latest() if robot else None
-                    if frame is None:
-                        self._json({"error": "no such robot or no frame yet"}, HTTPStatus.NOT_FOUND)
-                    else:
-                        self._send(200, encode_jpeg(frame.rgb), "image/jpeg")
-                else:
-                    self._json({"error": "not found"}, HTTPStatus.NOT_FOUND)
-
-            def do_POST(self) -> None:  # noqa: N802
-                verb = self.path.split("?")[0].removeprefix("/api/")
-                try:
-                    length = int(self.headers.get("Content-Length", 0))
-                    body = json.loads(self.rfile.read(length) or b"{}")
-                    self._json(console.post(verb, body))
-                except LtdataError as exc:
-                    self._json({"error": str(exc)}, HTTPStatus.BAD_REQUEST)
-                except (ValueError, TypeError) as exc:
-                    self._json({"error": f"bad request: {exc}"}, HTTPStatus.BAD_REQUEST)
-
-        self.server = ThreadingHTTPServer((host, port), Handler)
-        self.server.daemon_threads = True
-        self.url = f"http://{host}:{self.server.server_address[1]}/"
-        self._thread = threading.Thread(target=self.server.serve_forever, name="web-console", daemon=True)
+    @staticmethod
+    def bind(port: int, **limits: Any) -> LocalServer:
+        """Bind the console's port (call before any robot starts); `limits`: LocalServer's body limits."""
+        return LocalServer(port, bodyless_posts=frozenset({ESTOP_PATH}), **limits)
 
     def _keep(self, e: Event) -> None:
         self._recent = (self._recent + [f"{'[' + e.robot + '] ' if e.robot else ''}{e.kind}: {e.message}"])[-50:]
@@ -265,27 +241,78 @@ class WebConsole:
         st["prompt"] = self.operator.prompts[-1] if self.operator.prompts else ""
         return st
 
+    def estop(self) -> dict[str, Any]:
+        """Every robot, whatever the request said (its body is never read)."""
+        report = self.operator.session.emergency_stop("web")
+        return {"ok": not report.failed, "reply": report.message(), "stopped": list(report.stopped),
+                "failed": report.failed}
+
     def post(self, verb: str, body: dict[str, Any]) -> dict[str, Any]:
         robot = body.get("robot") or None
+        if robot is not None and not isinstance(robot, str):
+            raise LtdataError(f"robot must be a name, got {type(robot).__name__}")
         if verb == "teleop":
             if self.operator.teleop is None:
                 raise LtdataError("teleoperation is off in this session")
-            self.operator.teleop.set_velocity(robot, float(body.get("vx", 0)), float(body.get("vy", 0)))
+            vx, vy = (body.get(k, 0) for k in ("vx", "vy"))
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (vx, vy)):
+                raise LtdataError("teleop: vx and vy must be finite numbers")
+            self.operator.session.targets(robot)  # an unknown name is an error, not a silent no-op
+            self.operator.teleop.set_velocity(robot, float(vx), float(vy))
             return {"ok": True}
         if verb == "instruct":
-            cmd = Command("instruct", robot, str(body.get("text", "")))
-        elif verb in VERBS:
+            text = body.get("text", "")
+            if not isinstance(text, str):
+                raise LtdataError(f"instruction text must be a string, got {type(text).__name__}")
+            cmd = Command("instruct", robot, text)
+        elif verb in VERBS and verb != "estop":
             if verb == "clear" and robot is None:
                 raise LtdataError("clear needs a robot name")
             cmd = Command(verb, robot)
         else:
             raise LtdataError(f"unknown command {verb!r}")
-        reply = self.operator.execute(cmd, "web", confirmed=bool(body.get("confirm", False)))
+        reply = self.operator.execute(cmd, "web", confirmed=body.get("confirm") is True)
         return {"ok": not reply or verb in ("status", "prompt"), "reply": reply}
 
+    def app(self) -> Any:
+        """The Starlette app: the page, status, camera frames, the e-stop and the other commands."""
+        from starlette.applications import Starlette
+        from starlette.concurrency import run_in_threadpool
+        from starlette.requests import Request
+        from starlette.responses import HTMLResponse, JSONResponse, Response
+        from starlette.routing import Route
+
+        def page(request: Request) -> Response:
+            return HTMLResponse(PAGE)
+
+        def status(request: Request) -> Response:
+            return JSONResponse(self.status())
+
+        def frame(request: Request) -> Response:
+            robot = self.operator.session.robots.get(request.path_params["robot"])
+            latest = robot.camera.latest() if robot else None
+            if latest is None:
+                return JSONResponse({"error": "no such robot or no frame yet"}, 404)
+            return Response(encode_jpeg(latest.rgb), media_type="image/jpeg")
+
+        def estop(request: Request) -> Response:
+            return JSONResponse(self.estop())
+
+        async def command(request: Request) -> Response:
+            try:
+                body = json_object(await request.body())
+                return JSONResponse(await run_in_threadpool(self.post, request.path_params["verb"], body))
+            except BadRequest as exc:
+                return JSONResponse({"error": str(exc)}, exc.status)
+            except LtdataError as exc:
+                return JSONResponse({"error": str(exc)}, 400)
+
+        return Starlette(routes=[Route("/", page), Route("/api/status", status), Route("/frame/{robot}.jpg", frame),
+                                 Route(ESTOP_PATH, estop, methods=["POST"]),
+                                 Route("/api/{verb}", command, methods=["POST"])])
+
     def start(self) -> None:
-        self._thread.start()
+        self.server.start(self.app())
 
     def close(self) -> None:
-        self.server.shutdown()
-        self.server.server_close()
+        self.server.close()

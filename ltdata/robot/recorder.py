@@ -117,7 +117,7 @@ def session_extra(runner: RobotRunner, timeline: list, policy: str, session_id: 
     return {
         "session": session_id, "policy": policy, "control_rate_hz": runner.policy.control_rate_hz,
         "camera_latency_s": runner.camera.latency_ns / 1e9, "dry_run": runner.safety.dry_run,
-        "max_step_m": runner.safety.max_step_m, "instruction_timeline": mine,
+        "max_speed_m_s": runner.safety.max_speed_m_s, "max_step_m": runner.max_step_m, "instruction_timeline": mine,
         "counts": {"ticks": st.ticks, "actions": st.actions_sent, "watchdog": st.watchdog_fires,
                    "slow_steps": st.slow_steps, "stale_frames": st.stale_frames, "clamped": st.clamped,
                    "step_limited": st.step_limited},

@@ -8,13 +8,15 @@ Per robot, three things run concurrently and never wait on each other:
   executor   sends each action as a safety-gated absolute setpoint (target + delta); when no action
              arrives within the watchdog deadline it holds the arm where it is.
 A `Session` routes the operator's instructions and stop commands to one robot or all, and logs
-every event and the instruction timeline.
+every event and the instruction timeline. An e-stop always reaches every robot. A control thread that
+fails is a fault (the arm is held, the status says why); a monitor notices a thread that died.
 """
 
 from __future__ import annotations
 
 import json
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +34,8 @@ from .safety import HIGH, LOW, Halt, SafetyConfig, gate, in_workspace, watchdog_
 from .timebase import now_ns, sleep_until, to_host_ns
 
 MAX_SAMPLES = 100_000  # timing samples kept per robot for the summary
+ESTOP_CONFIRM_S = 2.0  # an arm's SDK e-stop that has not returned by then is reported as failed
+MONITOR_PERIOD_S = 0.1  # how often the session checks that every control thread is alive
 
 
 @dataclass(frozen=True)
@@ -127,10 +131,12 @@ class RobotRunner:
         self.name, self.arm, self.camera, self.policy, self.events = name, arm, camera, policy, events
         self.safety = safety
         self.period_ns = round(1e9 / policy.control_rate_hz)
+        self.max_step_m = safety.step_m(policy.control_rate_hz)
         self.watchdog_ns = watchdog_timeout_ns(self.period_ns, safety)
         self.max_frame_age_ns = round(max_frame_age_s * 1e9)
         self.stats = RobotStats()
         self.halt = Halt.NONE
+        self.reason = ""  # why it is halted, in words (status and page show it)
         self.holding = False  # the watchdog holds the arm until the next action
         self.target = np.zeros(2)  # the commanded setpoint (virtual in dry-run)
         self.last_action: Sent | None = None
@@ -148,6 +154,7 @@ class RobotRunner:
         self._threads: list[threading.Thread] = []
         self._fault_seen = ""
         self._warn_seen = 0
+        self._dead: set[str] = set()  # control threads the monitor found stopped
 
     # --- operator commands (any thread) --------------------------------------------------------
     def set_instruction(self, text: str) -> int:
@@ -161,34 +168,47 @@ class RobotRunner:
 
     def stop_motion(self, reason: str = "operator stop") -> None:
         if self.halt == Halt.NONE:
-            self.halt = Halt.STOPPED
+            self.halt, self.reason = Halt.STOPPED, reason
         self._hold()
         self.events.add(self.name, "stop", reason)
 
     def resume(self) -> str:
         if self.halt in (Halt.ESTOP, Halt.FAULT):
-            return f"{self.name} is {self.halt.value}: clear it first (confirmed)"
+            return f"{self.name} is {self.halt.value} ({self.reason}): clear it first (confirmed)"
         self._resync()
-        self.halt = Halt.NONE
+        self.halt, self.reason = Halt.NONE, ""
         self.events.add(self.name, "info", "resumed")
         return ""
 
-    def emergency_stop(self) -> None:
-        self.halt = Halt.ESTOP
+    def latch_estop(self, source: str) -> None:
+        """From now on the executor sends nothing (instant; the SDK stop follows)."""
+        self.halt, self.reason = Halt.ESTOP, f"e-stop ({source})"
+
+    def emergency_stop(self, source: str = "api") -> str:
+        """Latch, then the arm's own e-stop; '' or why the SDK call failed (reported, never raised)."""
+        self.latch_estop(source)
         try:
             self.arm.emergency_stop()
-        finally:
-            self.events.add(self.name, "stop", "EMERGENCY STOP")
+        except Exception as exc:  # noqa: BLE001 - one arm's failure must not keep the others moving
+            why = f"{type(exc).__name__}: {exc}"
+            self.reason = f"e-stop ({source}) FAILED: {why}"
+            self.events.add(self.name, "fault", f"EMERGENCY STOP FAILED: {why}; use the hardware e-stop")
+            return why
+        self.events.add(self.name, "stop", f"EMERGENCY STOP ({source})")
+        return ""
 
     def clear(self, confirmed: bool) -> str:
         """clean_error + re-enable, only when the operator confirmed; the arm then stays stopped."""
         if not confirmed:
             return "clearing errors re-enables the arm: confirm it"
+        if self._dead:
+            return (f"{self.name}: control thread(s) {', '.join(sorted(self._dead))} stopped; end the session "
+                    "and start it again")
         why = self.arm.recover()
         if why:
             self.events.add(self.name, "fault", f"clear failed: {why}")
             return why
-        self.halt = Halt.STOPPED
+        self.halt, self.reason = Halt.STOPPED, "cleared; resume to continue"
         self._fault_seen = ""
         self._resync()
         self.events.add(self.name, "info", "errors cleared and re-enabled; `resume` to continue")
@@ -242,6 +262,24 @@ class RobotRunner:
                 self.target = self.arm.hold()
             except Exception as exc:  # noqa: BLE001 - a failed hold must be reported, never swallowed
                 self.events.add(self.name, "error", f"hold failed: {exc}")
+
+    def fault(self, why: str) -> None:
+        """Stop following the policy and hold the arm until the operator clears it (an e-stop stays one)."""
+        if self.halt == Halt.FAULT and self.reason == why:
+            return
+        if self.halt != Halt.ESTOP:
+            self.halt, self.reason = Halt.FAULT, why
+        self._hold()
+        self.events.add(self.name, "fault", f"{why}; the arm is held; `clear {self.name}` (confirmed), then resume")
+
+    def check_threads(self) -> None:
+        """The monitor's check: a control thread that stopped while the robot runs is a fault."""
+        if not self._running.is_set():
+            return
+        for t in self._threads:
+            if not t.is_alive() and t.name not in self._dead:
+                self._dead.add(t.name)
+                self.fault(f"control thread {t.name} stopped")
 
     # --- inference --------------------------------------------------------------------------------
     def _observation(self, frame, state) -> dict[str, np.ndarray]:
@@ -310,29 +348,37 @@ class RobotRunner:
     def _executor_loop(self) -> None:
         last = now_ns()
         while self._running.is_set():
-            with self._cond:
-                deadline = last + self.watchdog_ns
-                while self._action is None and self._running.is_set():
-                    left = deadline - now_ns()
-                    if left <= 0:
-                        break
-                    self._cond.wait(min(left / 1e9, 0.02))
-                action, self._action = self._action, None
-            if not self._running.is_set():
-                return
-            self._watch_arm()
-            now = now_ns()
-            if action is None:
-                if not self.holding and self.halt == Halt.NONE:
-                    self.stats.watchdog_fires += 1
-                    self.holding = True
-                    self._hold()
-                    self.events.add(self.name, "watchdog", f"no action for {(now - last) / 1e6:.0f} ms "
-                                    f"(> {self.watchdog_ns / 1e6:.0f} ms): holding position")
-                last = now
-                continue
-            last = now
-            self._execute(action)
+            try:
+                last = self._executor_step(last)
+            except Exception as exc:  # noqa: BLE001 - an SDK call that raises is a fault, never a dead thread
+                self.fault(f"executor failed: {type(exc).__name__}: {exc}")
+                time.sleep(MONITOR_PERIOD_S)  # a call that keeps raising must not spin
+                last = now_ns()
+
+    def _executor_step(self, last: int) -> int:
+        """Wait for the next action (or the watchdog deadline) and act on it; returns the new `last`."""
+        with self._cond:
+            deadline = last + self.watchdog_ns
+            while self._action is None and self._running.is_set():
+                left = deadline - now_ns()
+                if left <= 0:
+                    break
+                self._cond.wait(min(left / 1e9, 0.02))
+            action, self._action = self._action, None
+        if not self._running.is_set():
+            return last
+        self._watch_arm()
+        now = now_ns()
+        if action is None:
+            if not self.holding and self.halt == Halt.NONE:
+                self.stats.watchdog_fires += 1
+                self.holding = True
+                self._hold()
+                self.events.add(self.name, "watchdog", f"no action for {(now - last) / 1e6:.0f} ms "
+                                f"(> {self.watchdog_ns / 1e6:.0f} ms): holding position")
+            return now
+        self._execute(action)
+        return now
 
     def _execute(self, action: Action) -> None:
         if self.halt != Halt.NONE:
@@ -341,7 +387,7 @@ class RobotRunner:
         if self.holding:
             self.holding = False
             self.events.add(self.name, "info", "actions flow again: watchdog released")
-        g = gate(self.target, action.delta, self.safety)
+        g = gate(self.target, action.delta, self.max_step_m)
         if g.rejected:
             self.events.add(self.name, "error", f"tick {action.tick}: non-finite action {action.delta} ignored")
             return
@@ -373,7 +419,7 @@ class RobotRunner:
             self._fault_seen = fault
             detail = f": {self.arm.describe(state.error_code)}" if state.error_code else ""
             if self.halt != Halt.ESTOP:
-                self.halt = Halt.FAULT
+                self.halt, self.reason = Halt.FAULT, f"arm {fault}"
             self.events.add(self.name, "fault", f"{fault}{detail}; `clear {self.name}` (confirmed) to clean_error "
                             "and re-enable")
         if state.warn_code != self._warn_seen:
@@ -387,7 +433,7 @@ class RobotRunner:
         last = self.last_action
         return {
             "name": self.name, "kind": self.arm.kind, "instruction": self.instruction,
-            "halt": self.halt.value, "holding": self.holding, "dry_run": self.safety.dry_run,
+            "halt": self.halt.value, "reason": self.reason, "holding": self.holding, "dry_run": self.safety.dry_run,
             "fault": state.fault, "error_code": state.error_code, "warn_code": state.warn_code,
             "effector": [round(float(v), 4) for v in state.effector],
             "target": [round(float(v), 4) for v in self.target],
@@ -395,6 +441,21 @@ class RobotRunner:
             "ticks": self.stats.ticks, "actions": self.stats.actions_sent, "watchdog": self.stats.watchdog_fires,
             "slow_steps": self.stats.slow_steps, "stale_frames": self.stats.stale_frames,
         }
+
+
+@dataclass(frozen=True)
+class EStopReport:
+    """What an e-stop reached: the robots whose SDK stop returned, and why the others failed."""
+
+    stopped: tuple[str, ...]
+    failed: dict[str, str]
+
+    def message(self) -> str:
+        done = f"EMERGENCY STOP: every robot latched; SDK stop confirmed for {', '.join(self.stopped) or 'none'}"
+        if not self.failed:
+            return done
+        return done + "; FAILED for " + "; ".join(f"{n}: {why}" for n, why in self.failed.items()) + \
+            " (use the hardware e-stop)"
 
 
 @dataclass(frozen=True)
@@ -424,7 +485,8 @@ class Session:
         self._lock = threading.Lock()
         self.closed = threading.Event()
 
-    def _targets(self, robot: str | None) -> list[RobotRunner]:
+    def targets(self, robot: str | None) -> list[RobotRunner]:
+        """The robots a command names: all for None/""/"all"/"*", else the one (an unknown name is an error)."""
         if robot in (None, "", "all", "*"):
             return list(self.robots.values())
         if robot not in self.robots:
@@ -435,7 +497,7 @@ class Session:
         text = " ".join(text.split())
         if not text:
             raise LtdataError("empty instruction")
-        targets = self._targets(robot)
+        targets = self.targets(robot)
         for r in targets:
             r.set_instruction(text)
         entry = TimelineEntry(now_ns(), tuple(r.name for r in targets), text, source)
@@ -447,18 +509,42 @@ class Session:
         return entry
 
     def stop(self, robot: str | None = None) -> None:
-        for r in self._targets(robot):
+        for r in self.targets(robot):
             r.stop_motion()
 
     def resume(self, robot: str | None = None) -> list[str]:
-        return [m for r in self._targets(robot) if (m := r.resume())]
+        return [m for r in self.targets(robot) if (m := r.resume())]
 
-    def emergency_stop(self, robot: str | None = None) -> None:
-        for r in self._targets(robot):
-            r.emergency_stop()
+    def emergency_stop(self, source: str = "api") -> EStopReport:
+        """Every robot, whatever was asked: all are latched first (no executor sends another setpoint),
+        then each arm's SDK e-stop runs on its own thread, so one that raises or hangs never keeps
+        another moving. Failures are reported (and logged), never raised."""
+        robots = list(self.robots.values())
+        for r in robots:
+            r.latch_estop(source)
+        results: dict[str, str] = {}
+
+        def stop(r: RobotRunner) -> None:
+            results[r.name] = r.emergency_stop(source)
+
+        threads = [threading.Thread(target=stop, args=(r,), name=f"estop-{r.name}", daemon=True) for r in robots]
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + ESTOP_CONFIRM_S
+        for t in threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        failed = {}
+        for r in robots:
+            why = results.get(r.name)
+            if why is None:
+                why = f"the SDK e-stop did not return within {ESTOP_CONFIRM_S:g} s"
+                self.events.add(r.name, "fault", f"EMERGENCY STOP UNCONFIRMED: {why}; use the hardware e-stop")
+            if why:
+                failed[r.name] = why
+        return EStopReport(tuple(r.name for r in robots if r.name not in failed), failed)
 
     def clear(self, robot: str, confirmed: bool) -> str:
-        return self._targets(robot)[0].clear(confirmed)
+        return self.targets(robot)[0].clear(confirmed)
 
     def status(self) -> dict[str, Any]:
         return {"robots": [r.status() for r in self.robots.values()],
@@ -487,12 +573,19 @@ class Session:
         t0 = now_ns() + min(r.period_ns for r in self.robots.values())
         for r in self.robots.values():
             r.run(t0)
+        threading.Thread(target=self._monitor, name="monitor", daemon=True).start()
         self.events.add("", "info", f"running {len(self.robots)} robot(s): {', '.join(self.robots)}")
 
+    def _monitor(self) -> None:
+        """The threads' watchdog: a control thread that died (an SDK that exits it) is a fault."""
+        while not self.closed.wait(MONITOR_PERIOD_S):
+            for r in self.robots.values():
+                r.check_threads()
+
     def close(self) -> None:
+        self.closed.set()
         for r in self.robots.values():
             r.close()
-        self.closed.set()
         if self._timeline_file is not None:
             self._timeline_file.close()
             self._timeline_file = None

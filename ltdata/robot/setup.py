@@ -8,14 +8,17 @@ privileged), or ``teleop`` (set by `collect`).
 
 from __future__ import annotations
 
+import contextlib
 import getpass
+import math
 import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from ..errors import LtdataError
+from ..errors import LtdataError, UsageError
+from ..ids import check_id
 from ..policy.protocol import Policy, check_rate
 from ..sim import constants as C
 from .cameras import DEFAULT_LATENCY_S, FrameHub, OpenCVCamera, RealSenseCamera
@@ -45,6 +48,18 @@ class RunSpec:
     device: str = "cpu"
     teleop_speed_m_s: float = 0.1
 
+    def validate(self) -> RunSpec:
+        """Refuse numbers that cannot work before anything starts (SafetyConfig checks its own)."""
+        rules = {"above 0": lambda v: v > 0, ">= 0": lambda v: v >= 0, "": lambda v: True}
+        for what, value, rule in (("--rate (Hz)", self.rate_hz, "above 0"),
+                                  ("teleop --speed (m/s)", self.teleop_speed_m_s, "above 0"),
+                                  ("xArm --speed (mm/s)", self.xarm.get("speed_mm_s"), "above 0"),
+                                  ("--camera-latency (s)", self.camera_latency_s, ">= 0"),
+                                  ("xArm --z-mm", self.xarm.get("z_mm"), "")):
+            if value is not None and not (math.isfinite(value) and rules[rule](value)):
+                raise UsageError(f"{what} must be a finite number {rule}".rstrip() + f", got {value!r}")
+        return self
+
 
 @dataclass
 class Robot:
@@ -64,7 +79,8 @@ def parse_robot(spec: str, index: int) -> tuple[str, str, str]:
         raise LtdataError(f"--robot {spec!r}: expected [NAME=]sim or [NAME=]xarm:IP")
     if kind == "xarm" and not arg:
         raise LtdataError(f"--robot {spec!r}: xarm needs an address, e.g. xarm:192.168.1.221")
-    return name or (f"{kind}{index}" if kind == "sim" else f"xarm-{arg}"), kind, arg
+    name = name or (f"{kind}{index}" if kind == "sim" else f"xarm-{arg}")
+    return check_id(name, f"--robot {spec!r}: robot name"), kind, arg  # it names recorded episodes
 
 
 def _camera(spec: str, name: str, latency_s: float) -> FrameHub:
@@ -157,68 +173,74 @@ def run_session(spec: RunSpec, *, record_dir: Path | None = None, operator_name:
                 terminal: bool = True, duration_s: float | None = None, log_dir: Path | None = None,
                 teleop: TeleopInput | None = None, prompts: bool = False, say: Callable[[str], None] = print,
                 on_started: Callable[[Session, Operator, WebConsole | None], None] | None = None) -> SessionResult:
-    """Run until the operator quits, `duration_s` passes or Ctrl-C (the keyboard e-stop)."""
+    """Run until the operator quits, `duration_s` passes or Ctrl-C (the keyboard e-stop).
+
+    The web console's port is bound first: a busy port is an error before any camera or robot starts."""
     session_id = time.strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
+    spec.validate()
     rate = policy_rate(spec)
-    robots = build_robots(spec, rate)
-    log_dir = log_dir or (record_dir / ".sessions" / session_id if record_dir else None)
-    events = EventLog(log_dir / "events.jsonl" if log_dir else None)
-    for cam in {id(r.camera): r.camera for r in robots}.values():
-        if hasattr(cam, "start"):
-            cam.start()
-    runners = []
-    for r in robots:
-        # Simulated robots' first instruction is the task's, known once the world starts.
-        runners.append(RobotRunner(r.name, r.arm, r.camera, make_policy(spec, r, rate, teleop), events,
-                                   spec.safety, r.first_instruction))
-    session = Session(runners, events, log_dir / "timeline.jsonl" if log_dir else None)
-    operator = Operator(session, prompt_drawer(spec.seed) if prompts else None, teleop)
-    web = None
-    recorders: list[Recorder] = []
-    episodes: list[Path] = []
-    captures: dict[str, list[int]] = {}
-    try:
-        session.start()
-        for r, robot in zip(runners, robots):
-            if not r.instruction and robot.env_view is not None and robot.env_view.world.instruction:
-                session.instruct(robot.env_view.world.instruction, r.name, source="sim-task")
-        if record_dir is not None:
-            shown = [operator.new_prompt()] if prompts else []
-            recorders = [Recorder(record_dir, r, f"{session_id}-{r.name}", operator=operator_name or getpass.getuser(),
-                                  prompts=shown) for r in runners]
-            for rec in recorders:
-                rec.start()
-        if web_port is not None:
-            web = WebConsole(operator, port=web_port)
-            web.start()
-            say(f"web console: {web.url}")
-        if terminal:
-            TerminalConsole(operator).start()
-        if on_started is not None:
-            on_started(session, operator, web)
-        deadline = None if duration_s is None else time.monotonic() + duration_s
-        try:
-            while not operator.quit.wait(0.1):
-                if deadline is not None and time.monotonic() >= deadline:
-                    break
-        except KeyboardInterrupt:
-            session.emergency_stop()
-            say("keyboard e-stop: every arm stopped")
-        for rec in recorders:
-            rec.runner.stop_motion("session ends")
-        for rec in recorders:
-            rec.writer.meta["prompts"] = list(operator.prompts)
-            episodes.append(rec.close(session_extra(rec.runner, session.timeline, spec.policy, session_id)))
-            captures[rec.runner.name] = [to_host_ns(t) for t in rec.capture_ns]
-        recorders = []
-    finally:
-        for rec in recorders:
-            rec.abort()
-        if web is not None:
-            web.close()
-        session.close()
+    spec.safety.step_m(rate)
+    with WebConsole.bind(web_port) if web_port is not None else contextlib.nullcontext() as server:
+        robots = build_robots(spec, rate)
+        log_dir = log_dir or (record_dir / ".sessions" / session_id if record_dir else None)
+        events = EventLog(log_dir / "events.jsonl" if log_dir else None)
         for cam in {id(r.camera): r.camera for r in robots}.values():
-            if hasattr(cam, "stop"):
-                cam.stop()
-        events.close()
-    return SessionResult(session_id, {r.name: r.stats for r in runners}, episodes, events, list(session.timeline), captures)
+            if hasattr(cam, "start"):
+                cam.start()
+        runners = []
+        for r in robots:
+            # Simulated robots' first instruction is the task's, known once the world starts.
+            runners.append(RobotRunner(r.name, r.arm, r.camera, make_policy(spec, r, rate, teleop), events,
+                                       spec.safety, r.first_instruction))
+        session = Session(runners, events, log_dir / "timeline.jsonl" if log_dir else None)
+        operator = Operator(session, prompt_drawer(spec.seed) if prompts else None, teleop)
+        web = None
+        recorders: list[Recorder] = []
+        episodes: list[Path] = []
+        captures: dict[str, list[int]] = {}
+        try:
+            session.start()
+            for r, robot in zip(runners, robots):
+                if not r.instruction and robot.env_view is not None and robot.env_view.world.instruction:
+                    session.instruct(robot.env_view.world.instruction, r.name, source="sim-task")
+            if record_dir is not None:
+                shown = [operator.new_prompt()] if prompts else []
+                who = operator_name or getpass.getuser()
+                recorders = [Recorder(record_dir, r, f"{session_id}-{r.name}", operator=who, prompts=shown)
+                             for r in runners]
+                for rec in recorders:
+                    rec.start()
+            if server is not None:
+                web = WebConsole(operator, server)
+                web.start()
+                say(f"web console (open this URL, it carries the session token): {web.url}")
+            if terminal:
+                TerminalConsole(operator).start()
+            if on_started is not None:
+                on_started(session, operator, web)
+            deadline = None if duration_s is None else time.monotonic() + duration_s
+            try:
+                while not operator.quit.wait(0.1):
+                    if deadline is not None and time.monotonic() >= deadline:
+                        break
+            except KeyboardInterrupt:
+                say(f"keyboard e-stop: {session.emergency_stop('keyboard').message()}")
+            for rec in recorders:
+                rec.runner.stop_motion("session ends")
+            for rec in recorders:
+                rec.writer.meta["prompts"] = list(operator.prompts)
+                episodes.append(rec.close(session_extra(rec.runner, session.timeline, spec.policy, session_id)))
+                captures[rec.runner.name] = [to_host_ns(t) for t in rec.capture_ns]
+            recorders = []
+        finally:
+            for rec in recorders:
+                rec.abort()
+            if web is not None:
+                web.close()
+            session.close()
+            for cam in {id(r.camera): r.camera for r in robots}.values():
+                if hasattr(cam, "stop"):
+                    cam.stop()
+            events.close()
+        return SessionResult(session_id, {r.name: r.stats for r in runners}, episodes, events, list(session.timeline),
+                             captures)

@@ -119,12 +119,12 @@ class XArm:
     def _move(self, x_mm: float, y_mm: float) -> int:
         c = self.config
         with self._lock:
+            if self._estopped:  # checked under the lock: no setpoint can follow an e-stop
+                return -9
             return self.api.set_position(x=x_mm, y=y_mm, z=c.z_mm, roll=c.roll_deg, pitch=c.pitch_deg, yaw=c.yaw_deg,
                                          speed=c.speed_mm_s, mvacc=c.acc_mm_s2, is_radian=False, wait=False)
 
     def send_target(self, xy: np.ndarray) -> int:
-        if self._estopped:
-            return -9
         code = self._move(*self._to_mm(xy))
         if code == 0:
             self._target = np.asarray(xy, float).copy()
@@ -187,8 +187,7 @@ class XArm:
 
 
 def _sdk_factory(ip: str) -> Any:
-    try:
-        from xarm.wrapper import XArmAPI
-    except ImportError:
-        raise LtdataError("--robot xarm:IP needs the xArm SDK: pip install 'ltdata[robot]'") from None
+    from ..extras import require_extra
+
+    XArmAPI = require_extra("xarm.wrapper", "robot", "--robot xarm:IP").XArmAPI
     return XArmAPI(ip, is_radian=False, do_not_open=True)

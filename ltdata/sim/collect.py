@@ -192,7 +192,7 @@ class CollectTruth:
 
 
 def _condition(d: dict[str, Any]) -> Condition:
-    return Condition(d["family"], d["block"], d.get("other"), d.get("where"))
+    return Condition(d["family"], d["block"], d.get("other"), d.get("where"), d.get("distance"))
 
 
 def success_agreement(truth: CollectTruth) -> tuple[int, int]:
@@ -266,7 +266,7 @@ def make_labels(episode_id: str, behaviours: list[Behaviour], truth: CollectTrut
     rows: dict[str, list] = {c: [] for c in LABEL_COLUMNS}
     truths = []
     for j, (horizon, span) in enumerate(picked):
-        parts = [generate(rng, b.condition.family, b.condition.block, b.condition.other, b.condition.where) for b in span.behaviours]
+        parts = [generate(rng, "ltdata", b.condition.wording(tuple(b.task.start_xy), b.task.avoid)) for b in span.behaviours]
         clean = parts[0]
         for p in parts[1:]:
             clean += str(rng.choice(MEDIUM_JOINERS)) + p

@@ -2,7 +2,8 @@
 
 Workspace and reset boxes live in `ltdata.workspace`; this module holds physics, blocks, camera
 and task thresholds. Directions use the board convention: "up" is -x (towards the robot base),
-"left" is -y.
+"left" is -y. The values are the public environment's (google-research/language-table), read
+from its source and checked side by side by `benchmarks/sim_parity.py`.
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ GRAVITY = -9.8
 # Control rate -> physics substeps per control step.
 SUBSTEPS = {10.0: 24, 5.0: 48}
 DEFAULT_CONTROL_RATE_HZ = 10.0
-ACTION_LIMIT = 0.1  # each action component lies in [-0.1, 0.1] metres
+ACTION_LIMIT = 0.1  # the action space: each component in [-0.1, 0.1] metres
+ENV_MODES = ("parity", "ltdata")  # parity: as the public env (reward 100, actions not clipped)
+GOAL_REWARD = {"parity": 100.0, "ltdata": 1.0}
 
 # --- arm and end effector --------------------------------------------------------------------
 ARM_URDF = "xarm/xarm6_robot_white.urdf"
@@ -25,21 +28,41 @@ ARM_TIP_LINK = 6
 ARM_JOINTS = 6
 EFFECTOR_HEIGHT = 0.145  # IK target z of link 6
 JOINT_FORCE = 1200.0
+# The arm starts every world here (the public env's pose for target (0.3, -0.2, 0.145)).
+INITIAL_JOINT_POSITIONS = (-0.5875016909413221, 0.15985553866983415, -0.4992862770497537,
+                           0.0017427885915130214, 0.33927183830553914, -3.7249551487437524)
+# IK as the public env: null-space IK with these limits, rest poses (0, 0, current joints 3-6).
+IK_ITERATIONS = 100
+IK_RESIDUAL = 1e-10
+IK_JOINT_LIMIT = 17.0
+# Link 6 points straight down: the rotation vector (0, pi, 0), as a quaternion (x, y, z, w).
+EFFECTOR_DOWN_QUATERNION = (0.0, 1.0, 0.0, 0.0)
+# The end effector: a head (a 10 mm x 30 mm cylinder) fixed at link 6 and, 0.029 m further along
+# link 6's axis, the pushing cylinder; each 0.1 kg, inertia scaled x3, fixed by a 1000 N constraint.
 EFFECTOR_RADIUS = 0.0127
 EFFECTOR_LENGTH = 0.135
+EFFECTOR_HEAD_RADIUS = 0.005
+EFFECTOR_HEAD_LENGTH = 0.03
+EFFECTOR_TIP_OFFSET = 0.029
+EFFECTOR_LINK_MASS = 0.1
 EFFECTOR_FRICTION = 1.0
-EFFECTOR_RGBA = (0.85, 0.85, 0.85, 1.0)
-# The tip points straight down: Euler (pi, 0, 0).
-EFFECTOR_DOWN_EULER = (math.pi, 0.0, 0.0)
+ROLLING_FRICTION = 0.0001  # effector and blocks
+EFFECTOR_INERTIA_SCALE = 3.0
+EFFECTOR_CONSTRAINT_FORCE = 1000.0
+EFFECTOR_HEAD_RGBA = (0.2, 0.2, 0.2, 1.0)
+EFFECTOR_RGBA = (0.5, 0.5, 0.5, 1.0)
+HEAD_SEGMENTS = 64  # the head's polygon
+CYLINDER_HULL_SEGMENTS = 32  # PyBullet's URDF importer makes a cylinder collision a 32-gon hull
 
 # --- board (visual only) ---------------------------------------------------------------------
-BOARD_THICKNESS = 0.002
-BOARD_RGBA = (0.62, 0.55, 0.45, 1.0)
+BOARD_RGBA = (0.2, 0.2, 0.2, 1.0)
 
 # --- blocks ----------------------------------------------------------------------------------
 BLOCK_MASS = 0.01
 BLOCK_FRICTION = 0.5
-BLOCK_HEIGHT = 0.0381
+BLOCK_HEIGHT = 0.0381  # block origins (and centres of mass) sit at the middle of the bottom face
+# Every block's top and bottom edges are rounded: (inset from the outline, height) of the rings.
+BLOCK_BEVEL = ((0.0022, 0.0), (0.00066, 0.0006), (0.0, 0.00203))
 COLOURS: dict[str, tuple[float, float, float, float]] = {
     "red": (1.0, 0.4, 0.4, 1.0),
     "blue": (0.4, 0.4, 1.0, 1.0),
@@ -59,18 +82,19 @@ BLOCK_SETS: dict[str, tuple[str, ...]] = {
 }
 # "RANDOM_<k>" block sets draw k of BLOCKS_16 at every reset.
 RANDOM_SET_PREFIX = "RANDOM_"
-PARK_XY = (5.0, 5.0)  # where blocks that are not in play wait (far off the board)
+PARK_XY = (5.0, 5.0)  # where blocks that are not in play wait (far off the board), 0.1 m apart
 
-# --- reset -----------------------------------------------------------------------------------
-# Reset keeps block centres > 0.0175 m + one nominal 4 cm footprint apart; every footprint fits in
-# a circle of BLOCK_MAX_RADIUS (checked in blocks.py), so blocks never start interpenetrating.
+# --- reset (as the public env) ---------------------------------------------------------------
+# Block centres are drawn > MIN_BLOCK_SEPARATION apart and > MIN_EFFECTOR_CLEARANCE from the
+# effector target, then physics settles them: blocks touch, the closest pair sits ~4 cm apart.
 MIN_BLOCK_SEPARATION = 0.0175
-BLOCK_NOMINAL_SIZE = 0.04
-MIN_BLOCK_CENTRE_DISTANCE = MIN_BLOCK_SEPARATION + BLOCK_NOMINAL_SIZE
-BLOCK_MAX_RADIUS = MIN_BLOCK_CENTRE_DISTANCE / 2
 MIN_EFFECTOR_CLEARANCE = 0.06
-SETTLE_SUBSTEPS = 24
+PLACE_TRIES = 20  # candidate poses per block before the whole layout is drawn again
+PARK_SUBSTEPS = 100  # blocks away, the world settles
+ARM_SUBSTEPS = 100  # the arm drives to its start
+SETTLE_SUBSTEPS = 200  # blocks placed, physics settles them
 MAX_RESET_TRIES = 1000
+TASK_TRIES = 100  # a task whose target falls outside the bounds is drawn again this often
 
 # --- camera ----------------------------------------------------------------------------------
 CAMERA_POSITION = (0.75, 0.0, 0.5)
@@ -90,8 +114,9 @@ BLOCK2BLOCK_START_MIN = 0.06
 BLOCK2BLOCK_SUCCESS = 0.05
 ABSOLUTE_SUCCESS = 0.115
 ABSOLUTE_CENTER_SUCCESS = 0.1
-RELATIVE_MAGNITUDE = 0.15
-RELATIVE_FAR_MAGNITUDE = 0.25
+# block2relativelocation moves "near" or "far"; both are drawn with equal odds before the bounds
+# test, which refuses far moves more often (about 29 % of the tasks posed are far).
+RELATIVE_MAGNITUDES = {"near": 0.15, "far": 0.25}
 RELATIVE_SUCCESS = 0.1
 SIDE_CARDINAL_OFFSET = 0.08
 SIDE_DIAGONAL_OFFSET = 0.04  # (+-0.04, +-0.04), not normalised
@@ -139,8 +164,11 @@ SIDE_OFFSETS: dict[str, tuple[float, float]] = {
 }
 
 # --- evaluation protocol ---------------------------------------------------------------------
+# Relative, block-to-block-relative and separate targets must lie strictly inside the reset box.
+BLOCK2BLOCK_TRIES = 10  # pairs drawn for block2block / point2block before the layout is redrawn
 BENCHMARK_FAMILIES = ("block2block", "block2absolutelocation", "block2relativelocation",
                       "block2blockrelativelocation", "separate")
 EXTRA_FAMILIES = ("point2block",)
 DEFAULT_EPISODES = 50
-DEFAULT_MAX_STEPS = 200
+# The public eval loop stops after `steps > 200`: an episode gets 201 steps.
+DEFAULT_MAX_STEPS = 201

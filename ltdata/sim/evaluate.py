@@ -1,8 +1,9 @@
 """The simulated benchmark: success rate (Wilson 95 % interval) and SPL (bootstrap interval) per family.
 
-Every episode's seed is derived from (seed, family, episode index) and each reset restores the
-world saved at construction, so the same seed gives the same episodes and numbers whatever the
-number of workers. SPL (Anderson et al. 2018) = mean_i S_i * l_i / max(p_i, l_i) with p_i the
+Every episode's seed is derived from (seed, family, episode index) and each reset builds a fresh
+world, so the same seed gives the same episodes and numbers whatever the number of workers. The
+env runs in parity mode by default: the public benchmark's tasks, resets, looks and instructions,
+201 steps at most (its eval loop's allowance). SPL (Anderson et al. 2018) = mean_i S_i * l_i / max(p_i, l_i) with p_i the
 commanded effector path and l_i `Task.shortest_path` at reset (docs/eval.md).
 """
 
@@ -43,6 +44,7 @@ class EvalConfig:
     workers: int = 1
     block_set: str = "BLOCK_8"
     control_rate_hz: float = C.DEFAULT_CONTROL_RATE_HZ
+    mode: str = "parity"  # the env's mode: "parity" (as the public benchmark) or "ltdata"
     video_dir: str | None = None  # MP4s of the first `videos` episodes per family go here
     videos: int = 1
     device: str = "cpu"
@@ -159,9 +161,9 @@ _WORKER: dict[tuple, Any] = {}
 
 
 def _worker_env(cfg: EvalConfig) -> LanguageTableEnv:
-    key = ("env", cfg.block_set, cfg.control_rate_hz)
+    key = ("env", cfg.block_set, cfg.control_rate_hz, cfg.mode)
     if key not in _WORKER:
-        _WORKER[key] = LanguageTableEnv(EnvConfig(cfg.block_set, cfg.control_rate_hz, None, "none"))
+        _WORKER[key] = LanguageTableEnv(EnvConfig(cfg.block_set, cfg.control_rate_hz, None, "none", mode=cfg.mode))
     return _WORKER[key]
 
 

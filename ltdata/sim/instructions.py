@@ -1,96 +1,105 @@
-"""Synonym-based instruction generator and the int32[512] UTF-8 instruction encoding.
+"""Instructions: sampling and enumerating them from a grammar, reading them back, and the int32[512]
+UTF-8 encoding of the observation.
 
-Every family has templates over synonym sets (verbs, prepositions, block, location, direction and
-side phrases); `generate` picks one combination with the caller's random generator, so the
-instruction is part of the seeded episode. `templates_for` enumerates every phrasing for coverage.
+`generate` draws one sentence with the caller's random generator (so it is part of the seeded
+episode), `phrasings` lists every sentence a wording can get, `parse_instruction` maps a sentence
+back to what it names on a board (each sentence of the parity grammar has exactly one reading).
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
 
 from ..errors import LtdataError
 from ..schema import INSTRUCTION_LENGTH
+from . import constants as C
+from .choices import Picker, exhaust
+from .grammar import GRAMMARS, Wording
 
-VERBS = ("push the", "move the", "slide the", "put the")
-TO = ("to the", "towards the", "close to the", "next to the")
-SHAPE_WORDS = {
-    "moon": ("moon", "crescent"),
-    "cube": ("cube", "square"),
-    "star": ("star",),
-    "pentagon": ("pentagon",),
-    "circle": ("circle",),
-    "triangle": ("triangle",),
-    "heart": ("heart",),
-    "hexagon": ("hexagon",),
-}
-LOCATION_WORDS = {
-    "top": ("top of the board", "top edge of the board", "top center of the board"),
-    "top_left": ("top left corner", "top left of the board", "upper left corner"),
-    "top_right": ("top right corner", "top right of the board", "upper right corner"),
-    "center": ("middle of the board", "center of the board", "center"),
-    "center_left": ("left side of the board", "center left", "middle of the left side"),
-    "center_right": ("right side of the board", "center right", "middle of the right side"),
-    "bottom": ("bottom of the board", "bottom edge of the board", "bottom center of the board"),
-    "bottom_left": ("bottom left corner", "bottom left of the board", "lower left corner"),
-    "bottom_right": ("bottom right corner", "bottom right of the board", "lower right corner"),
-}
-DIRECTION_WORDS = {
-    "up": ("up", "upwards"),
-    "down": ("down", "downwards"),
-    "left": ("left", "to the left"),
-    "right": ("right", "to the right"),
-    "up_left": ("up and to the left", "diagonally up and left"),
-    "up_right": ("up and to the right", "diagonally up and right"),
-    "down_left": ("down and to the left", "diagonally down and left"),
-    "down_right": ("down and to the right", "diagonally down and right"),
-}
-AMOUNT_WORDS = ("", "slightly ", "a bit ", "a little ")
-SIDE_WORDS = {
-    "top": ("top side of the", "top of the", "above the"),
-    "bottom": ("bottom side of the", "bottom of the", "below the"),
-    "left": ("left side of the", "left of the"),
-    "right": ("right side of the", "right of the"),
-    "top_left": ("top left side of the", "top left of the"),
-    "top_right": ("top right side of the", "top right of the"),
-    "bottom_left": ("bottom left side of the", "bottom left of the"),
-    "bottom_right": ("bottom right side of the", "bottom right of the"),
-}
-SEPARATE_VERBS = ("separate the", "pull the", "move the", "push the")
-SEPARATE_FROM = ("from the", "away from the", "apart from the")
-SEPARATE_REST = ("rest of the blocks", "other blocks", "group")
-POINT_VERBS = ("move your arm to the", "point at the", "go to the", "touch the")
+STYLES = tuple(GRAMMARS)
 
 
-def block_phrases(block: str) -> tuple[str, ...]:
-    colour, shape = block.split("_", 1)
-    return tuple(f"{colour} {w}" for w in SHAPE_WORDS[shape])
+def _grammar(style: str):
+    if style not in GRAMMARS:
+        raise LtdataError(f"unknown instruction style {style!r}; choose from {', '.join(STYLES)}")
+    return GRAMMARS[style]
 
 
-def templates_for(family: str, block: str, other: str | None = None, where: str | None = None) -> list[str]:
-    """Every phrasing of one task condition (the generator samples one of these)."""
-    b = block_phrases(block)
-    o = block_phrases(other) if other else ("",)
-    if family == "block2block":
-        return [f"{v} {x} {t} {y}" for v, x, t, y in itertools.product(VERBS, b, TO, o)]
-    if family == "block2absolutelocation":
-        return [f"{v} {x} {t} {w}" for v, x, t, w in itertools.product(VERBS, b, TO, LOCATION_WORDS[where])]
-    if family == "block2relativelocation":
-        return [f"{v} {x} {a}{d}" for v, x, a, d in itertools.product(VERBS, b, AMOUNT_WORDS, DIRECTION_WORDS[where])]
-    if family == "block2blockrelativelocation":
-        return [f"{v} {x} to the {s} {y}" for v, x, s, y in itertools.product(VERBS, b, SIDE_WORDS[where], o)]
-    if family == "separate":
-        return [f"{v} {x} {f} {y}" for v, x, f, y in itertools.product(SEPARATE_VERBS, b, SEPARATE_FROM, o + SEPARATE_REST)]
-    if family == "point2block":
-        return [f"{v} {x}" for v, x in itertools.product(POINT_VERBS, b)]
-    raise LtdataError(f"unknown task family {family!r}")
+def generate(rng: np.random.Generator, style: str, wording: Wording) -> str:
+    return _grammar(style)(Picker(rng), wording)
 
 
-def generate(rng: np.random.Generator, family: str, block: str, other: str | None = None, where: str | None = None) -> str:
-    options = templates_for(family, block, other, where)
-    return options[int(rng.integers(len(options)))]
+@functools.lru_cache(maxsize=8192)
+def phrasings(style: str, wording: Wording) -> tuple[str, ...]:
+    """Every sentence the grammar can produce for this wording, sorted."""
+    grammar = _grammar(style)
+    return tuple(sorted(exhaust(lambda pick: grammar(pick, wording))))
+
+
+def wordings(board: tuple[str, ...], families: tuple[str, ...] = C.BENCHMARK_FAMILIES + C.EXTRA_FAMILIES):
+    """Every wording of the families on this board. separate: the avoid lists of one to three
+    blocks (each named or grouped) and one of four (always a group word)."""
+    pairs = list(itertools.permutations(board, 2))
+    for f in families:
+        if f == "block2block":
+            yield from (Wording(f, a, b, board=board) for a, b in pairs)
+        elif f == "block2absolutelocation":
+            yield from (Wording(f, a, where=w, board=board) for a in board for w in C.ABSOLUTE_LOCATIONS)
+        elif f == "block2relativelocation":
+            yield from (Wording(f, a, where=d, distance=m, board=board)
+                        for a in board for d in C.DIRECTIONS for m in C.RELATIVE_MAGNITUDES)
+        elif f == "block2blockrelativelocation":
+            yield from (Wording(f, a, b, s, board=board) for a, b in pairs for s in C.SIDE_OFFSETS)
+        elif f == "separate":
+            for a in board:
+                others = [b for b in board if b != a]
+                for k in range(1, min(3, len(others)) + 1):
+                    yield from (Wording(f, a, v[0], avoid=v, board=board) for v in itertools.permutations(others, k))
+                if len(others) >= 4:
+                    yield Wording(f, a, others[0], avoid=tuple(others[:4]), board=board)
+        elif f == "point2block":
+            yield from (Wording(f, a, board=board) for a in board)
+        else:
+            raise LtdataError(f"unknown task family {f!r}")
+
+
+def _strip(w: Wording) -> Wording:
+    return Wording(w.family, w.block, w.other, w.where, w.distance, w.avoid)
+
+
+def _collapse(said_by: list[Wording]) -> frozenset[Wording]:
+    """The readings of a sentence from the wordings that produce it. separate sentences name only
+    some of the avoid blocks (or none: "the group"): they read as the avoid lists' common prefix."""
+    out = {_strip(w) for w in said_by if w.family != "separate"}
+    by_block: dict[str, list[tuple[str, ...]]] = {}
+    for w in said_by:
+        if w.family == "separate":
+            by_block.setdefault(w.block, []).append(w.avoid)
+    for block, lists in by_block.items():
+        prefix: tuple[str, ...] = ()
+        for column in zip(*lists):
+            if len(set(column)) > 1:
+                break
+            prefix += (column[0],)
+        out.add(Wording("separate", block, prefix[0] if prefix else None, avoid=prefix))
+    return frozenset(out)
+
+
+@functools.lru_cache(maxsize=8)
+def _readings(style: str, board: tuple[str, ...]) -> dict[str, frozenset[Wording]]:
+    said_by: dict[str, list[Wording]] = {}
+    for w in wordings(board):
+        for s in phrasings(style, w):
+            said_by.setdefault(s, []).append(w)
+    return {s: _collapse(ws) for s, ws in said_by.items()}
+
+
+def parse_instruction(text: str, board: tuple[str, ...], style: str = "parity") -> list[Wording]:
+    """Every reading of the sentence on this board (empty: the grammar cannot produce it)."""
+    return sorted(_readings(style, tuple(board)).get(text, ()), key=repr)
 
 
 def encode_instruction(text: str) -> np.ndarray:

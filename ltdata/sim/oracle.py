@@ -1,22 +1,30 @@
 """A scripted push planner: the evaluator's sanity check and the demonstrator for simulated play.
 
-Each control step it replans from the current state: go around the block to the pre-push pose
-(behind the block, on the line from the goal through the block), then push along that line.
-The sub-behaviours (`push_target`, `point_target`) are pure functions of positions so a
-collector can chain them; `OraclePolicy` wraps them in the `Policy` protocol with privileged
-access to the environment's state and task.
+Each control step it replans from the true state. The pushed block's route to its goal goes
+round the other blocks (a shortest path on a visibility graph of points circling each one); the
+effector pushes the block towards the route's next corner from behind it, and to get behind it
+the effector follows its own shortest path round every block. `next_target` is a pure function of
+(task, state) so a collector can chain behaviours; `OraclePolicy` wraps it in the `Policy`
+protocol with privileged access to an env's state and task.
 """
 
 from __future__ import annotations
 
+import heapq
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..policy.baselines import InstructedPolicy
 from ..schema import EFFECTOR_TARGET
+from ..workspace import TARGET_X, TARGET_Y
 from . import constants as C
 from .blocks import block_mesh, shape_of
+from .state import SimState
+from .tasks import Task, side_points
+
+RING_POINTS = 12  # graph nodes around each obstacle
 
 
 @dataclass(frozen=True)
@@ -26,8 +34,14 @@ class PushParams:
     approach_speed: float = 0.4
     push_speed: float = 0.2
     margin: float = 0.004  # gap kept between effector and block when arriving behind it
-    clearance: float = 0.025  # extra sideways clearance when going around a block
+    block_clearance: float = 0.006  # extra gap between the pushed block's route and other blocks
+    effector_clearance: float = 0.006  # extra gap between the effector's route and blocks
     align_tolerance: float = 0.008  # lateral error under which pushing starts / continues
+    slow_radius: float = 0.05  # within this of its goal the block is pushed at half speed
+
+
+def block_radius(block: str) -> float:
+    return block_mesh(shape_of(block)).radius
 
 
 def _unit(v: np.ndarray, fallback: np.ndarray | None = None) -> np.ndarray:
@@ -43,38 +57,100 @@ def _toward(current: np.ndarray, goal: np.ndarray, max_move: float) -> np.ndarra
     return goal if n <= max_move else current + delta * (max_move / n)
 
 
-def push_target(target: np.ndarray, block_xy: np.ndarray, goal: np.ndarray, block_radius: float,
-                rate_hz: float, params: PushParams = PushParams()) -> np.ndarray:
-    """The next commanded effector target for pushing the block at `block_xy` towards `goal`."""
-    target, block_xy, goal = (np.asarray(a, float) for a in (target, block_xy, goal))
-    d = _unit(goal - block_xy)
-    reach = C.EFFECTOR_RADIUS + block_radius + params.margin  # effector centre behind the block
-    rel = target - block_xy
+def _segments_clear(p: np.ndarray, q: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """(len(p), len(q)) booleans: does segment p_i -> q_j keep out of every disc?"""
+    if len(centres) == 0:
+        return np.ones((len(p), len(q)), bool)
+    d = q[None, :, :] - p[:, None, :]  # (P, Q, 2)
+    rel = centres[None, None, :, :] - p[:, None, None, :]  # (P, 1, K, 2)
+    dd = np.maximum(np.sum(d * d, axis=-1), 1e-18)[:, :, None]
+    t = np.clip(np.sum(rel * d[:, :, None, :], axis=-1) / dd, 0.0, 1.0)  # (P, Q, K)
+    closest = p[:, None, None, :] + t[..., None] * d[:, :, None, :]
+    gap = np.hypot(*(closest - centres[None, None]).transpose(3, 0, 1, 2))
+    return np.all(gap >= radii[None, None, :], axis=-1)
+
+
+def route(start: np.ndarray, goal: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> list[np.ndarray]:
+    """The shortest path from start to goal keeping out of the discs (and inside the target box),
+    as its corners after start; [goal] when the way is clear or no path exists. Discs holding the
+    start or the goal are left out (the public oracle drops obstacles at its goal too)."""
+    start, goal = np.asarray(start, float), np.asarray(goal, float)
+    keep = (np.hypot(*(centres - start).T) > radii) & (np.hypot(*(centres - goal).T) > radii) if len(centres) else []
+    centres, radii = (centres[keep], radii[keep]) if len(centres) else (centres, radii)
+    if _segments_clear(start[None], goal[None], centres, radii)[0, 0]:
+        return [goal]
+    a = 2 * math.pi * np.arange(RING_POINTS) / RING_POINTS
+    ring = np.stack([np.cos(a), np.sin(a)], 1) / math.cos(math.pi / RING_POINTS)  # polygon outside the circle
+    nodes = (centres[:, None, :] + (radii[:, None, None] * 1.02) * ring[None]).reshape(-1, 2)
+    lo, hi = np.array([TARGET_X[0], TARGET_Y[0]]), np.array([TARGET_X[1], TARGET_Y[1]])
+    inside_box = np.all((nodes >= lo) & (nodes <= hi), axis=1)
+    free = np.all(np.hypot(*(nodes[:, None] - centres[None]).transpose(2, 0, 1)) >= radii[None] * 0.999, axis=1)
+    pts = np.concatenate([start[None], goal[None], nodes[inside_box & free]])
+    ok = _segments_clear(pts, pts, centres, radii * 0.999)
+    length = np.hypot(*(pts[:, None] - pts[None]).transpose(2, 0, 1))
+    best, prev, heap = {0: 0.0}, {}, [(0.0, 0)]
+    while heap:
+        cost, i = heapq.heappop(heap)
+        if i == 1:
+            break
+        if cost > best.get(i, math.inf):
+            continue
+        for j in np.nonzero(ok[i])[0]:
+            c = cost + length[i, j]
+            if c < best.get(int(j), math.inf):
+                best[int(j)], prev[int(j)] = c, i
+                heapq.heappush(heap, (c, int(j)))
+    if 1 not in prev:
+        return [goal]
+    path, k = [], 1
+    while k != 0:
+        path.append(pts[k])
+        k = prev[k]
+    return path[::-1]
+
+
+def aim_point(task: Task, s: SimState) -> np.ndarray:
+    """Where the oracle pushes the block (point2block: where it moves the effector). For
+    block2blockrelativelocation: the nearest candidate point at least 0.06 m from the anchor
+    block (nearer ones would need the anchor pushed), else the farthest."""
+    if task.family != "block2blockrelativelocation":
+        return task.goal_point(s)
+    pts = side_points(s.xy(task.condition.other), task.condition.where)
+    far = np.hypot(*(pts - s.xy(task.condition.other)).T)
+    ok = far >= 0.06
+    if not ok.any():
+        return pts[-1]
+    cand = pts[ok]
+    return cand[int(np.argmin(np.hypot(*(cand - s.xy(task.block)).T)))]
+
+
+def next_target(task: Task, s: SimState, rate_hz: float, params: PushParams = PushParams()) -> np.ndarray:
+    """The next commanded effector target for the task from state s."""
+    target = np.asarray(s.target_xy, float)
+    if task.family == "point2block":
+        return _toward(target, s.xy(task.block), params.approach_speed / rate_hz)
+    block = s.xy(task.block)
+    r_block = block_radius(task.block)
+    others = [b for b in s.blocks if b != task.block and not (task.family == "block2block" and b == task.condition.other)]
+    centres = np.array([s.xy(b) for b in others]).reshape(-1, 2)
+    r_others = np.array([block_radius(b) for b in others])
+    goal = aim_point(task, s)
+    corner = route(block, goal, centres, r_others + r_block + params.block_clearance)[0]
+    d = _unit(corner - block)
+    reach = C.EFFECTOR_RADIUS + r_block + params.margin  # effector centre behind the block
+    rel = target - block
     along = float(rel @ d)
-    perp = rel - along * d
-    lateral = float(np.hypot(*perp))
-    approach = params.approach_speed / rate_hz
-    push = params.push_speed / rate_hz
+    lateral = float(np.hypot(*(rel - along * d)))
     if along < -0.6 * reach and lateral < params.align_tolerance + 0.25 * max(0.0, -along - reach):
         # Behind the block and on the line: push through it (aim a step past the contact point).
-        remaining = float(np.hypot(*(goal - block_xy)))
-        aim = block_xy - d * reach + d * min(push * 2.0, remaining + push)
+        remaining = float(np.hypot(*(goal - block)))
+        push = params.push_speed / rate_hz * (0.5 if remaining < params.slow_radius else 1.0)
+        aim = block - d * reach + d * min(push * 2.0, remaining + push)
         return _toward(target, aim, push)
-    if along > -0.6 * reach:
-        # Beside or in front of the block: swing round it at a safe distance.
-        side = _unit(perp, np.array([-d[1], d[0]]))
-        waypoint = block_xy + side * (reach + params.clearance) - d * 0.7 * reach
-        return _toward(target, waypoint, approach)
-    return _toward(target, block_xy - d * (reach + 0.5 * params.margin), approach)
-
-
-def point_target(target: np.ndarray, goal: np.ndarray, rate_hz: float, params: PushParams = PushParams()) -> np.ndarray:
-    """The next commanded target for moving the effector to `goal`."""
-    return _toward(np.asarray(target, float), np.asarray(goal, float), params.approach_speed / rate_hz)
-
-
-def block_radius(block: str) -> float:
-    return block_mesh(shape_of(block)).radius
+    pre = block - d * (reach + 0.5 * params.margin)
+    obstacles = np.concatenate([centres, block[None]])
+    radii = np.concatenate([r_others + C.EFFECTOR_RADIUS + params.effector_clearance, [reach - 0.5 * params.margin]])
+    return _toward(target, route(target, pre, obstacles, radii)[0], params.approach_speed / rate_hz)
 
 
 class OraclePolicy(InstructedPolicy):
@@ -90,12 +166,8 @@ class OraclePolicy(InstructedPolicy):
 
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         task, state = self.env.task, self.env.state()
-        target = np.asarray(observation[EFFECTOR_TARGET.sim], float)
         if task is None:
             return np.zeros(2, np.float32)
-        if task.family == "point2block":
-            nxt = point_target(target, state.xy(task.block), self.control_rate_hz, self.params)
-        else:
-            nxt = push_target(target, state.xy(task.block), task.goal_point(state), block_radius(task.block),
-                              self.control_rate_hz, self.params)
+        target = np.asarray(observation[EFFECTOR_TARGET.sim], float)
+        nxt = next_target(task, state, self.control_rate_hz, self.params)
         return np.clip(nxt - target, -C.ACTION_LIMIT, C.ACTION_LIMIT).astype(np.float32)

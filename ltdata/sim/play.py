@@ -19,9 +19,9 @@ import numpy as np
 from ..workspace import TARGET_X, TARGET_Y
 from . import constants as C
 from .instructions import generate
-from .oracle import PushParams, block_radius, point_target, push_target
+from .oracle import PushParams, block_radius, next_target
 from .state import SimState
-from .tasks import Condition, Task, bind_task
+from .tasks import Condition, Task, bind_task, neighbours
 
 CORNERS = ("top_left", "top_right", "bottom_left", "bottom_right")
 # Each kind of long-horizon prompt and how a person might phrase it.
@@ -151,7 +151,8 @@ def plan_prompt(kind: str, s: SimState, rng: np.random.Generator) -> list[Condit
     centre = np.mean([s.xy(b) for b in blocks], axis=0)
     out = []
     for b in blocks[: int(rng.integers(2, 4))]:
-        out.append(Condition("block2relativelocation", b, where=_direction_name(s.xy(b) - centre + rng.normal(0, 0.02, 2))))
+        out.append(Condition("block2relativelocation", b, where=_direction_name(s.xy(b) - centre + rng.normal(0, 0.02, 2)),
+                             distance="near"))
     pairs = sorted((float(np.hypot(*(s.xy(a) - s.xy(b)))), a, b) for a in blocks for b in blocks if a != b)
     if pairs and pairs[0][0] < C.SEPARATE_NEIGHBOUR:
         out.insert(0, Condition("separate", pairs[0][1], pairs[0][2]))
@@ -197,12 +198,13 @@ class PlayOperator:
                 self._next_prompt(s, substep)
             while self._queue:
                 cond = self._queue.pop(0)
-                task = bind_task(cond, s, generate(self.rng, cond.family, cond.block, cond.other, cond.where))
+                avoid = neighbours(s, cond.block) if cond.family == "separate" else ()
+                task = bind_task(cond, s, generate(self.rng, "ltdata", cond.wording(s.blocks, avoid)))
                 if feasible(task, s):
                     self._begin(task, substep)
                     return
         cond = Condition("point2block", s.blocks[int(self.rng.integers(len(s.blocks)))])
-        task = bind_task(cond, s, generate(self.rng, cond.family, cond.block))
+        task = bind_task(cond, s, generate(self.rng, "ltdata", cond.wording(s.blocks)))
         if not task.success(s):
             self._begin(task, substep)
         else:  # nothing to do: look a little longer
@@ -244,10 +246,7 @@ class PlayOperator:
             f, phase = self._wobble
             k = 1.0 + self.params.speed_wobble * np.sin(2 * np.pi * f * (substep - self._current.start) * C.TIME_STEP + phase)
             push = replace(self._push, approach_speed=self._push.approach_speed * k, push_speed=self._push.push_speed * k)
-            if task.family == "point2block":
-                goal = point_target(s.target_xy, s.xy(task.block), rate, push)
-            else:
-                goal = push_target(s.target_xy, s.xy(task.block), task.goal_point(s), block_radius(task.block), rate, push)
+            goal = next_target(task, s, rate, push)
             self._leg = (s.target_xy.copy(), goal, substep, substep + self._substeps(1.0 / rate))
         a, z, t0, t1 = self._leg
         return a + (z - a) * min(1.0, (substep - t0) / max(t1 - t0, 1))

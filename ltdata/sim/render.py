@@ -19,11 +19,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pybullet as p
+from ..extras import pybullet as p
 
 from . import constants as C
 from .blocks import create_visual
-from .scene import add_static_scene
+from .scene import add_static_scene, head_visual, tip_visual
 
 RENDER_MODES = ("fast", "reference", "none")
 
@@ -137,31 +137,21 @@ class FastRenderer:
         self._blocks = {src: p.createMultiBody(0, -1, create_visual(p, m, name), physicsClientId=m)
                         for name, src in scene["blocks"].items()}
         self._effector_src = scene["effector"]
-        self._effector = self._copy_body(scene["effector"])
+        self._head = p.createMultiBody(0, -1, head_visual(m), physicsClientId=m)
+        self._tip = p.createMultiBody(0, -1, tip_visual(m), physicsClientId=m)
         self._arm = scene["arm"]
         self._links = self._arm_links()  # link index -> (visual shape, mirror body or None)
         self._link_ids = list(self._links)
 
-    def _copy_body(self, body: int) -> int:
-        """A visual-only copy in the mirror of a single-link body of the physics scene."""
-        vis = p.getVisualShapeData(body, physicsClientId=self._src)[0]
-        shape = self._shape_from_data(vis[2], vis[3], vis[4], vis[5], vis[6], vis[7], simplify=False)
-        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=self._src)
-        return p.createMultiBody(0, -1, shape, basePosition=pos, baseOrientation=orn, physicsClientId=self._mirror)
-
-    def _shape_from_data(self, geom: int, dims, filename: bytes, local_pos, local_orn, rgba, simplify: bool = True) -> int:
+    def _shape_from_data(self, geom: int, dims, filename: bytes, local_pos, local_orn, rgba) -> int:
         m = self._mirror
         kw = dict(rgbaColor=rgba, visualFramePosition=local_pos, visualFrameOrientation=local_orn, physicsClientId=m)
         if geom == p.GEOM_MESH:
-            mesh = simplified_mesh(filename.decode(), C.ARM_RENDER_GRID_M / max(dims)) if simplify else None
+            mesh = simplified_mesh(filename.decode(), C.ARM_RENDER_GRID_M / max(dims))
             if mesh is not None:
                 verts, idx, normals = mesh
                 return p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=idx, normals=normals, meshScale=dims, **kw)
             return p.createVisualShape(p.GEOM_MESH, fileName=filename.decode(), meshScale=dims, **kw)
-        if geom == p.GEOM_BOX:
-            return p.createVisualShape(p.GEOM_BOX, halfExtents=[d / 2 for d in dims], **kw)
-        if geom == p.GEOM_CYLINDER:
-            return p.createVisualShape(p.GEOM_CYLINDER, length=dims[0], radius=dims[1], **kw)
         raise ValueError(f"unsupported visual geometry {geom}")
 
     def _arm_links(self) -> dict[int, list]:
@@ -179,7 +169,9 @@ class FastRenderer:
             pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=src)
             p.resetBasePositionAndOrientation(mirror, pos, orn, physicsClientId=m)
         pos, orn = p.getBasePositionAndOrientation(self._effector_src, physicsClientId=src)
-        p.resetBasePositionAndOrientation(self._effector, pos, orn, physicsClientId=m)
+        p.resetBasePositionAndOrientation(self._head, pos, orn, physicsClientId=m)
+        pos, orn = p.getLinkState(self._effector_src, 0, physicsClientId=src)[4:6]
+        p.resetBasePositionAndOrientation(self._tip, pos, orn, physicsClientId=m)
         visible = self._in_view()
         for link, show in zip(self._link_ids, visible):
             entry = self._links[link]

@@ -1,8 +1,10 @@
 """Task families: condition enumeration, sampling at reset, success rules and goal geometry.
 
-Success rules follow the public Language-Table rewards exactly (FACTS.md section 3): strict `<`
-tests on xy distances between block centres, the anchor-drag test of block2blockrelativelocation
-is `>`, point2block measures from the commanded effector target.
+Success rules and sampling follow the public Language-Table rewards exactly (FACTS.md section 3):
+strict `<` tests on xy distances between block centres, the anchor-drag test of
+block2blockrelativelocation is `>`, point2block measures from the commanded effector target.
+Relative, block-to-block-relative and separate targets are drawn again (up to TASK_TRIES times)
+while they fall outside the reset box; a layout where no draw fits is refused.
 """
 
 from __future__ import annotations
@@ -12,8 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import LtdataError
+from ..workspace import RESET_X, RESET_Y
 from . import constants as C
 from .blocks import block_mesh, shape_of
+from .grammar import Wording
 from .instructions import generate
 from .state import SimState
 
@@ -28,9 +32,13 @@ class Condition:
     block: str
     other: str | None = None
     where: str | None = None  # absolute location, direction or side name
+    distance: str | None = None  # block2relativelocation: "near" (0.15 m) or "far" (0.25 m)
 
     def label(self) -> str:
-        return " ".join(x for x in (self.family, self.block, self.other, self.where) if x)
+        return " ".join(x for x in (self.family, self.block, self.other, self.where, self.distance) if x)
+
+    def wording(self, board: tuple[str, ...], avoid: tuple[str, ...] = ()) -> Wording:
+        return Wording(self.family, self.block, self.other, self.where, self.distance, avoid, tuple(board))
 
 
 def check_families(families: tuple[str, ...] | list[str]) -> tuple[str, ...]:
@@ -40,12 +48,14 @@ def check_families(families: tuple[str, ...] | list[str]) -> tuple[str, ...]:
     return tuple(families)
 
 
-def conditions(blocks: tuple[str, ...] = C.BLOCK_SETS["BLOCK_8"], families: tuple[str, ...] = C.BENCHMARK_FAMILIES) -> list[Condition]:
+def conditions(blocks: tuple[str, ...] = C.BLOCK_SETS["BLOCK_8"], families: tuple[str, ...] = C.BENCHMARK_FAMILIES,
+               far: bool = False) -> list[Condition]:
     """The paper's task conditions (696 for BLOCK_8 and the five benchmark families).
 
     separate counts ordered pairs (A, B) of distinct blocks, B being a neighbour of A at reset;
-    block2relativelocation counts the 8 directions at the 0.15 m magnitude.
+    block2relativelocation counts the 8 directions at the 0.15 m magnitude (`far`: and at 0.25 m).
     """
+    distances = list(C.RELATIVE_MAGNITUDES) if far else ["near"]
     out: list[Condition] = []
     pairs = [(a, b) for a in blocks for b in blocks if a != b]
     for fam in check_families(families):
@@ -54,7 +64,7 @@ def conditions(blocks: tuple[str, ...] = C.BLOCK_SETS["BLOCK_8"], families: tupl
         elif fam == "block2absolutelocation":
             out += [Condition(fam, b, where=w) for b in blocks for w in C.ABSOLUTE_LOCATIONS]
         elif fam == "block2relativelocation":
-            out += [Condition(fam, b, where=d) for b in blocks for d in C.DIRECTIONS]
+            out += [Condition(fam, b, where=d, distance=m) for b in blocks for d in C.DIRECTIONS for m in distances]
         elif fam == "block2blockrelativelocation":
             out += [Condition(fam, a, b, s) for a, b in pairs for s in C.SIDE_OFFSETS]
         elif fam == "point2block":
@@ -114,9 +124,7 @@ class Task:
             pts = side_points(s.xy(c.other), c.where)
             return bool(np.min(np.hypot(*(pts - a).T)) < C.SIDE_SUCCESS)
         if fam == "separate":
-            centre = self._centroid(s)
-            goal = centre + C.SEPARATE_DISTANCE * _unit(a - centre)
-            return _dist(a, goal) < C.SEPARATE_SUCCESS
+            return _dist(a, separate_goal(a, self._centroid(s))) < C.SEPARATE_SUCCESS
         if fam == "point2block":
             return _dist(s.target_xy, a) < C.POINT2BLOCK_SUCCESS
         raise LtdataError(f"unknown task family {fam!r}")
@@ -135,8 +143,7 @@ class Task:
             pts = side_points(s.xy(c.other), c.where)
             return pts[int(np.argmin(np.hypot(*(pts - a).T)))]
         if fam == "separate":
-            centre = self._centroid(s)
-            return centre + C.SEPARATE_DISTANCE * _unit(a - centre)
+            return separate_goal(a, self._centroid(s))
         return a.copy()  # point2block
 
     def distance_to_goal(self, s: SimState) -> float:
@@ -174,8 +181,14 @@ class Task:
         return max(0.0, _dist(s.target_xy, s.xy(self.block)) - touch) + remaining
 
 
+def inside_bounds(xy: np.ndarray) -> bool:
+    """Strictly inside the reset box: where the public env keeps its task targets."""
+    return RESET_X[0] < xy[0] < RESET_X[1] and RESET_Y[0] < xy[1] < RESET_Y[1]
+
+
 def _separate_push_block(s: SimState) -> tuple[str, tuple[str, ...]] | None:
-    """The block whose neighbours (< SEPARATE_NEIGHBOUR) are closest on average, and those neighbours."""
+    """The block whose neighbours (< SEPARATE_NEIGHBOUR) are closest on average (ties: the first
+    in board order), and those neighbours, nearest first."""
     d = np.hypot(*(s.block_xy[:, None, :] - s.block_xy[None, :, :]).transpose(2, 0, 1))
     best: tuple[float, int] | None = None
     for i in range(len(s.blocks)):
@@ -185,53 +198,90 @@ def _separate_push_block(s: SimState) -> tuple[str, tuple[str, ...]] | None:
     if best is None:
         return None
     i = best[1]
-    order = np.argsort(d[i])
+    order = np.argsort(d[i], kind="stable")
     return s.blocks[i], tuple(s.blocks[j] for j in order if j != i and d[i, j] < C.SEPARATE_NEIGHBOUR)
 
 
-def sample_task(rng: np.random.Generator, family: str, s: SimState, condition: Condition | None = None) -> Task | None:
-    """A task for this layout, or None when the layout cannot host it (the caller re-draws the layout).
+def _draw(rng: np.random.Generator, family: str, s: SimState) -> Condition:
+    blocks = s.blocks
 
-    A task already solved at reset is refused too.
+    def pick(names) -> str:
+        names = list(names)
+        return names[int(rng.integers(len(names)))]
+
+    block = pick(blocks)
+    if family in ("block2block", "block2blockrelativelocation"):
+        if len(blocks) < 2:
+            raise LtdataError(f"{family} needs two blocks in play")
+        other = pick(b for b in blocks if b != block)
+        return Condition(family, block, other, pick(C.SIDE_OFFSETS) if family == "block2blockrelativelocation" else None)
+    if family == "block2absolutelocation":
+        return Condition(family, block, where=pick(C.ABSOLUTE_LOCATIONS))
+    if family == "block2relativelocation":
+        return Condition(family, block, where=pick(C.DIRECTIONS), distance=pick(C.RELATIVE_MAGNITUDES))
+    if family == "point2block":
+        return Condition(family, block)
+    raise LtdataError(f"unknown task family {family!r}")
+
+
+def _poses_well(cond: Condition, s: SimState) -> bool:
+    """The public reward's test of a drawn condition on this layout."""
+    a = s.xy(cond.block)
+    if cond.family == "block2block":
+        return _dist(a, s.xy(cond.other)) >= C.BLOCK2BLOCK_START_MIN
+    if cond.family == "point2block":
+        return _dist(a, s.target_xy) >= C.BLOCK2BLOCK_START_MIN
+    if cond.family == "block2relativelocation":
+        return inside_bounds(a + C.RELATIVE_MAGNITUDES[cond.distance] * np.asarray(C.DIRECTIONS[cond.where]))
+    if cond.family == "block2blockrelativelocation":
+        return inside_bounds(s.xy(cond.other) + np.asarray(C.SIDE_OFFSETS[cond.where]))
+    return True
+
+
+def sample_task(rng: np.random.Generator, family: str, s: SimState, condition: Condition | None = None,
+                style: str = "parity") -> Task | None:
+    """A task for this layout as the public reward draws it, or None when the layout cannot host
+    it (the caller draws a new layout).
+
+    block2block and point2block draw up to BLOCK2BLOCK_TRIES times for blocks >= 0.06 m apart (from
+    the effector target for point2block); relative and block-to-block-relative conditions up to
+    TASK_TRIES times for a target inside the reset box; separate takes the layout's push block,
+    refusing a target outside the box but not a board that is already solved; block2absolutelocation
+    and block2blockrelativelocation refuse a solved board. `style` picks the instruction grammar.
     """
     blocks = s.blocks
-    start = {b: s.xy(b).copy() for b in blocks}
     if condition is not None and (condition.block not in blocks or (condition.other and condition.other not in blocks)):
         raise LtdataError(f"condition {condition.label()} names a block that is not in play ({', '.join(blocks)})")
-    avoid: tuple[str, ...] = ()
+    if condition is not None and condition.family == "block2relativelocation" and condition.distance not in C.RELATIVE_MAGNITUDES:
+        raise LtdataError(f"condition {condition.label()}: distance must be one of {', '.join(C.RELATIVE_MAGNITUDES)}")
+    avoid: tuple[str, ...] | None = None
     if family == "separate":
         found = _separate_push_block(s)
         if found is None:
             return None
         block, avoid = found
-        other = avoid[0]
         if condition is not None and (condition.block != block or condition.other not in avoid):
             return None
-        cond = condition or Condition(family, block, other)
-    elif condition is not None:
-        cond = condition
+        cond = Condition(family, block, avoid[0])
+        if not inside_bounds(separate_goal(s.xy(block), np.mean([s.xy(b) for b in avoid], axis=0))):
+            return None
     else:
-        block = blocks[int(rng.integers(len(blocks)))]
-        others = [b for b in blocks if b != block]
-        if family == "block2block":
-            cond = Condition(family, block, others[int(rng.integers(len(others)))])
-        elif family == "block2absolutelocation":
-            names = list(C.ABSOLUTE_LOCATIONS)
-            cond = Condition(family, block, where=names[int(rng.integers(len(names)))])
-        elif family == "block2relativelocation":
-            names = list(C.DIRECTIONS)
-            cond = Condition(family, block, where=names[int(rng.integers(len(names)))])
-        elif family == "block2blockrelativelocation":
-            names = list(C.SIDE_OFFSETS)
-            cond = Condition(family, block, others[int(rng.integers(len(others)))], names[int(rng.integers(len(names)))])
-        elif family == "point2block":
-            cond = Condition(family, block)
+        tries = C.BLOCK2BLOCK_TRIES if family in ("block2block", "point2block") else C.TASK_TRIES
+        for _ in range(1 if condition is not None else tries):
+            cond = condition or _draw(rng, family, s)
+            if _poses_well(cond, s):
+                break
         else:
-            raise LtdataError(f"unknown task family {family!r}")
-    if cond.family == "block2block" and _dist(start[cond.block], start[cond.other]) < C.BLOCK2BLOCK_START_MIN:
+            return None
+    task = bind_task(cond, s, generate(rng, style, cond.wording(blocks, avoid or ())), avoid)
+    if family in ("block2absolutelocation", "block2blockrelativelocation") and task.success(s):
         return None
-    task = bind_task(cond, s, generate(rng, cond.family, cond.block, cond.other, cond.where), avoid or None)
-    return None if task.success(s) else task
+    return task
+
+
+def separate_goal(block_xy: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """SEPARATE_DISTANCE from the avoided blocks' centroid, on the side of the pushed block."""
+    return centre + C.SEPARATE_DISTANCE * _unit(np.asarray(block_xy, float) - centre)
 
 
 def bind_task(cond: Condition, s: SimState, instruction: str, avoid: tuple[str, ...] | None = None) -> Task:
@@ -243,8 +293,15 @@ def bind_task(cond: Condition, s: SimState, instruction: str, avoid: tuple[str, 
     start = {b: s.xy(b).copy() for b in s.blocks}
     target = None
     if cond.family == "block2relativelocation":
-        target = start[cond.block] + C.RELATIVE_MAGNITUDE * np.asarray(C.DIRECTIONS[cond.where])
+        if cond.distance not in C.RELATIVE_MAGNITUDES:
+            raise LtdataError(f"condition {cond.label()}: distance must be one of {', '.join(C.RELATIVE_MAGNITUDES)}")
+        target = start[cond.block] + C.RELATIVE_MAGNITUDES[cond.distance] * np.asarray(C.DIRECTIONS[cond.where])
     if cond.family == "separate" and avoid is None:
-        d = {b: _dist(start[cond.block], xy) for b, xy in start.items() if b != cond.block}
-        avoid = tuple(sorted((b for b in d if d[b] < C.SEPARATE_NEIGHBOUR), key=d.get))
+        avoid = neighbours(s, cond.block)
     return Task(cond, instruction, start, target, avoid or ())
+
+
+def neighbours(s: SimState, block: str) -> tuple[str, ...]:
+    """The blocks within SEPARATE_NEIGHBOUR of `block`, nearest first (separate's avoid set)."""
+    d = {b: _dist(s.xy(block), s.xy(b)) for b in s.blocks if b != block}
+    return tuple(sorted((b for b in d if d[b] < C.SEPARATE_NEIGHBOUR), key=d.get))

@@ -2,10 +2,12 @@
 
 Plain ingest needs each frame's presentation time, not its pixels. In an ISO-BMFF file those are
 in `moov` (stts, ctts), a few kB; demuxing reads every packet of `mdat` to learn the same. The
-tables give what FFmpeg's mov demuxer reports (pts = dts + composition offset, time base =
-1 / mdhd timescale) when no edit list shifts or cuts the track, so anything else (edit lists other
-than one plain edit, fragmented files, several video tracks, stz2 sizes) returns None and the
-caller demuxes. Every sample's data must lie inside the file, or the container is truncated.
+tables give what FFmpeg's mov demuxer reports (pts = dts + composition offset - the edit's media
+time, time base = 1 / mdhd timescale) when at most one edit shifts the track and covers every
+sample, as libx264 with B-frames writes it (the edit starts at the first frame's composition
+offset). Other edit lists leave `pts` None (the caller demuxes); fragmented files, several video
+tracks and stz2 sizes give no track at all. The sample count and every sample's data extent are
+known either way: data past the end of the file means the container is truncated.
 """
 
 from __future__ import annotations
@@ -22,10 +24,14 @@ _CONTAINERS = {b"moov", b"trak", b"mdia", b"minf", b"stbl", b"edts"}
 
 @dataclass(frozen=True)
 class Mp4Track:
-    pts: np.ndarray  # int64, in sample order (decode order)
+    pts: np.ndarray | None  # int64, in sample order (decode order); None when an edit list needs FFmpeg's rules
     timescale: int
     data_end: np.ndarray  # int64 end offset of each sample's data in the file
     file_size: int
+
+    @property
+    def n_samples(self) -> int:
+        return int(self.data_end.size)
 
     def first_sample_past_eof(self) -> int | None:
         past = np.flatnonzero(self.data_end > self.file_size)
@@ -60,6 +66,26 @@ def _boxes(buf: bytes, start: int, end: int):
         pos += size
 
 
+def cut_box(path: Path) -> tuple[str, int, int, int] | None:
+    """(type, offset, declared end, file size) of a top-level box that runs past the end of the file
+    (a cut or unfinished file: the moov-first mdat or the last fragment of a fragmented file), else None."""
+    with path.open("rb") as f:
+        f.seek(0, 2)
+        size = f.tell()
+        pos = 0
+        while pos < size:
+            f.seek(pos)
+            head = f.read(16)
+            box = _header(head, 0, size - pos) if len(head) >= 8 else None
+            if box is None:
+                return (head[4:8].decode("latin-1") if len(head) >= 8 else "?", pos, pos + 8, size)
+            kind, _, length = box
+            if pos + length > size:
+                return kind.decode("latin-1"), pos, pos + length, size
+            pos += length
+    return None
+
+
 def _moov(path: Path) -> bytes | None:
     """The moov box's bytes, found by walking the top-level boxes (mdat is skipped, not read)."""
     with path.open("rb") as f:
@@ -87,7 +113,7 @@ def _table(buf: bytes, start: int, fmt: str, fields: int) -> np.ndarray:
 
 
 def read_mp4_track(path: Path) -> Mp4Track | None:
-    """The video track's sample PTS and data extents, or None when a demux is needed."""
+    """The video track's sample PTS and data extents, or None when the tables cannot describe it."""
     moov = _moov(path)
     if moov is None:
         return None
@@ -104,21 +130,18 @@ def read_mp4_track(path: Path) -> Mp4Track | None:
     if len(videos) != 1 or None in found:
         return None
     stts, ctts, stsz, stsc, offsets, timescale, edit = videos[0]
-    deltas = np.repeat(stts[:, 1].astype(np.int64), stts[:, 0].astype(np.int64))
     n = int(stsz.size)
-    if deltas.size != n or n == 0 or offsets.size == 0:
+    if n == 0 or offsets.size == 0:
         return None
-    starts = np.concatenate([[0], np.cumsum(deltas[:-1])])
-    if edit is not None:  # one plain edit (media time 0) must cover every sample, or FFmpeg cuts the track
-        if not movie_timescale or edit * timescale < starts[-1] * movie_timescale:
-            return None
-    pts = starts
-    if ctts is not None:
-        comp = np.repeat(ctts[:, 1].astype(np.int64), ctts[:, 0].astype(np.int64))
-        if comp.size != n or comp.min() < 0:
-            return None
-        pts = starts + comp
-    # samples per chunk (stsc gives runs of chunks), then where each sample's data ends
+    data_end = _data_end(stsz, stsc, offsets)
+    if data_end is None:
+        return None
+    return Mp4Track(_pts(stts, ctts, n, timescale, movie_timescale, edit), timescale, data_end, path.stat().st_size)
+
+
+def _data_end(stsz: np.ndarray, stsc: np.ndarray, offsets: np.ndarray) -> np.ndarray | None:
+    """Where each sample's data ends: samples per chunk (stsc gives runs of chunks) from the chunk offsets."""
+    n = int(stsz.size)
     firsts = stsc[:, 0].astype(np.int64) - 1
     runs = np.diff(np.append(firsts, offsets.size))
     if firsts.size == 0 or firsts[0] != 0 or np.any(runs <= 0):
@@ -128,13 +151,34 @@ def read_mp4_track(path: Path) -> Mp4Track | None:
         return None
     csum = np.cumsum(stsz.astype(np.int64))
     before = np.repeat(np.concatenate([[0], csum])[np.cumsum(per_chunk) - per_chunk], per_chunk)
-    data_end = offsets.astype(np.int64)[np.repeat(np.arange(offsets.size), per_chunk)] + csum - before
-    return Mp4Track(pts, timescale, data_end, path.stat().st_size)
+    return offsets.astype(np.int64)[np.repeat(np.arange(offsets.size), per_chunk)] + csum - before
+
+
+def _pts(stts: np.ndarray, ctts: np.ndarray | None, n: int, timescale: int, movie_timescale: int,
+         edit: tuple[int, int] | None) -> np.ndarray | None:
+    """PTS as FFmpeg reports them, or None when its edit-list rules would drop or move samples."""
+    deltas = np.repeat(stts[:, 1].astype(np.int64), stts[:, 0].astype(np.int64))
+    if deltas.size != n:
+        return None
+    pts = np.concatenate([[0], np.cumsum(deltas[:-1])])
+    if ctts is not None:
+        comp = np.repeat(ctts[:, 1].astype(np.int64), ctts[:, 0].astype(np.int64))
+        if comp.size != n:
+            return None
+        pts = pts + comp
+    if edit is not None:  # one edit from media time M: FFmpeg shifts by M and cuts what lies outside it
+        duration, media_time = edit
+        if media_time < 0:
+            return None
+        pts = pts - media_time
+        if not movie_timescale or pts.min() < 0 or duration * timescale <= pts.max() * movie_timescale:
+            return None
+    return pts if pts.min() >= 0 else None
 
 
 def _track(buf: bytes, start: int, end: int):
-    """A video trak's (stts, ctts, stsz, stsc, chunk offsets, timescale, edit duration or None);
-    "other" for a trak of another kind; None when it needs a demux."""
+    """A video trak's (stts, ctts, stsz, stsc, chunk offsets, timescale, edit (duration, media time) or
+    None); "other" for a trak of another kind; None when it needs a demux."""
     tables: dict[bytes, int] = {}
 
     def walk(a: int, b: int) -> None:
@@ -153,9 +197,10 @@ def _track(buf: bytes, start: int, end: int):
         a = tables[b"elst"]
         wide = buf[a] == 1
         count = struct.unpack_from(">I", buf, a + 4)[0]
-        edit, media_time = struct.unpack_from(">Qq" if wide else ">Ii", buf, a + 8)
-        if count != 1 or media_time != 0:
-            return None  # a shifted or cut track: FFmpeg rewrites its timestamps
+        duration, media_time, rate = struct.unpack_from(">Qqi" if wide else ">Iii", buf, a + 8)
+        if count != 1 or rate != 1 << 16:
+            media_time = -1  # several edits or another rate: FFmpeg's rules, not ours (-1: an empty edit)
+        edit = (duration, media_time)
     if b"stz2" in tables or not all(k in tables for k in (b"stts", b"stsz", b"stsc")):
         return None
     a = tables[b"mdhd"]

@@ -13,7 +13,7 @@ Every producer (the simulated collector, the robot recorder, tests) writes throu
 
 from __future__ import annotations
 
-import json
+import os
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
@@ -23,12 +23,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..config import InputsConfig
 from ..errors import RejectError
-from ..schema import RAW_FORMAT, RAW_VERSION, ROBOT_TIME, TIME_UNITS, Reason
+from ..ids import check_id
+from ..schema import RAW_FORMAT, RAW_VERSION, ROBOT_TIME, Reason, Reject
 from ..store import atomic_write_json, new_tmp_dir, replace_dir
+from .guards import EpisodeFiles, printable
+from .manifest import MAX_MANIFEST_BYTES, parse_manifest
 
 MANIFEST = "manifest.json"
-ROBOT_LOG_FORMATS = ("parquet", "csv", "jsonl", "mcap")
+MAX_DEPTH = 32  # folders below the raw directory searched for episodes
 RECEIVE_TIME = "receive_time"
 HARDWARE_TIME = "hardware_time"
 
@@ -47,6 +51,7 @@ class CameraSpec:
     frame_times: Path | None  # sidecar with one receive time per frame
     primary: bool
     start_time: float | None  # receive time of the first frame, when there is no sidecar
+    latency_ms: float | None = None  # this episode's camera latency (manifest), overriding the pipeline's
 
 
 @dataclass
@@ -89,82 +94,141 @@ class RawEpisode:
         }
 
 
-def _bad(path: Path, message: str) -> RejectError:
-    return RejectError("ingest", str(path), "manifest", Reason.BAD_MANIFEST, message)
+def read_manifest(episode_dir: Path, inputs: InputsConfig | None = None) -> RawEpisode:
+    """The validated manifest of one episode with its file paths checked (``guards.EpisodeFiles``).
 
-
-def read_manifest(episode_dir: Path) -> RawEpisode:
+    Every problem is a RejectError naming the manifest field: ``invalid_id`` for an episode id or
+    camera name outside the id rule, ``bad_manifest`` for any other malformed field, and the path
+    guards' reasons (``path_outside``, ``not_a_file``, ``too_large``).
+    """
+    cfg = inputs or InputsConfig()
+    episode_dir = Path(episode_dir)
     path = episode_dir / MANIFEST
+    if not path.exists() and not path.is_symlink():
+        raise RejectError("ingest", printable(path), "", Reason.MISSING_FILE, "no manifest.json in episode directory")
+    files = EpisodeFiles(episode_dir, path, cfg)
+    files.file(MANIFEST, "manifest", MAX_MANIFEST_BYTES / (1 << 20))
     try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise RejectError("ingest", str(path), "", Reason.MISSING_FILE, "no manifest.json in episode directory") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise _bad(path, f"unreadable manifest: {exc}") from None
-    if not isinstance(data, dict) or data.get("format") != RAW_FORMAT:
-        raise _bad(path, f"not an ltdata raw manifest (format must be {RAW_FORMAT!r})")
-    if int(data.get("version", 0)) > RAW_VERSION:
-        raise _bad(path, f"raw format version {data.get('version')} is newer than this ltdata reads ({RAW_VERSION})")
-    for key in ("episode_id", "robot_log", "cameras"):
-        if key not in data:
-            raise _bad(path, f"missing key {key!r}")
-    unit = data.get("time_unit")
-    if unit is not None and unit != "auto" and unit not in TIME_UNITS:
-        raise _bad(path, f"time_unit {unit!r} is not one of {sorted(TIME_UNITS)} or 'auto'")
-    log = data["robot_log"]
-    fmt = log.get("format") or Path(log.get("path", "")).suffix.lstrip(".")
-    if fmt not in ROBOT_LOG_FORMATS:
-        raise _bad(path, f"robot_log format {fmt!r} is not one of {ROBOT_LOG_FORMATS}")
-    cams = data["cameras"]
-    if not isinstance(cams, list) or not cams:
-        raise _bad(path, "cameras must be a non-empty list")
-    cameras = []
-    for i, cam in enumerate(cams):
-        if "name" not in cam or "path" not in cam:
-            raise _bad(path, f"cameras[{i}] needs 'name' and 'path'")
-        cameras.append(
-            CameraSpec(
-                name=str(cam["name"]),
-                path=episode_dir / cam["path"],
-                frame_times=episode_dir / cam["frame_times"] if cam.get("frame_times") else None,
-                primary=bool(cam.get("primary", False)),
-                start_time=cam.get("start_time"),
-            )
+        with open(path, "rb") as fh:
+            data = fh.read(MAX_MANIFEST_BYTES + 1)
+    except OSError as exc:
+        raise RejectError("ingest", printable(path), "manifest", Reason.BAD_MANIFEST,
+                          f"unreadable manifest: {exc.strerror}") from None
+    m = parse_manifest(path, data)
+    file = files.file
+    log = m.robot_log
+    robot_log = RobotLogSpec(file(log.path, "robot_log.path", cfg.max_table_mb), log.resolved_format(), log.topic)
+    cameras = [
+        CameraSpec(
+            name=cam.name,
+            path=file(cam.path, f"cameras[{i}].path", cfg.max_video_mb),
+            frame_times=None if cam.frame_times is None else file(cam.frame_times, f"cameras[{i}].frame_times",
+                                                                    cfg.max_table_mb),
+            primary=cam.primary or (i == 0 and not any(c.primary for c in m.cameras)),
+            start_time=cam.start_time,
+            latency_ms=cam.latency_ms,
         )
-    primaries = [c for c in cameras if c.primary]
-    if len(primaries) > 1:
-        raise _bad(path, "more than one primary camera")
-    if not primaries:
-        cameras[0] = CameraSpec(**{**cameras[0].__dict__, "primary": True})
+        for i, cam in enumerate(m.cameras)
+    ]
     return RawEpisode(
         root=episode_dir,
-        episode_id=str(data["episode_id"]),
-        robot_id=str(data.get("robot_id", "")),
-        operator=str(data.get("operator", "")),
-        prompts=list(data.get("prompts", [])),
-        time_unit=unit,
-        robot_log=RobotLogSpec(episode_dir / log["path"], fmt, str(log.get("topic", ""))),
+        episode_id=m.episode_id,
+        robot_id=m.robot_id,
+        operator=m.operator,
+        prompts=list(m.prompts),
+        time_unit=m.time_unit,
+        robot_log=robot_log,
         cameras=cameras,
-        extra=dict(data.get("extra", {})),
+        extra=dict(m.extra),
     )
 
 
-def discover_episodes(raw_dir: Path) -> tuple[list[Path], list[RejectError]]:
-    """Episode directories under `raw_dir` (itself, or any folder below holding a manifest)."""
+@dataclass
+class Discovery:
+    """What `discover_episodes` found: episode folders, rejected folders, and notes on other folders."""
+
+    dirs: list[Path]
+    problems: list[RejectError]  # folders that look like episodes but cannot be one (e.g. a non-UTF-8 name)
+    notes: list[Reject]  # folders holding no episode (``not_an_episode``): reported, never an error
+
+
+def discover_episodes(raw_dir: Path) -> Discovery:
+    """Episode folders under `raw_dir` (itself, or any folder below holding a manifest.json).
+
+    Symlinked folders are followed once (a folder reached twice, or a link cycle, is visited once);
+    hidden folders (writers' temporary ones) are skipped; the topmost folders holding no episode
+    are noted. Folders are visited in sorted order, so the result never depends on the file system.
+    """
     raw_dir = Path(raw_dir)
     if not raw_dir.is_dir():
         raise FileNotFoundError(raw_dir)
-    if (raw_dir / MANIFEST).exists():
-        return [raw_dir], []
-    found = sorted({p.parent for p in raw_dir.rglob(MANIFEST)})
-    covered = set(found) | {parent for f in found for parent in f.parents}
-    problems = []
-    for child in sorted(p for p in raw_dir.iterdir() if p.is_dir() and not p.name.startswith(".")):
-        if child not in covered:
-            problems.append(
-                RejectError("ingest", str(child), "", Reason.MISSING_FILE, "directory holds no manifest.json")
-            )
-    return found, problems
+    found = Discovery([], [], [])
+    seen: set[str] = set()
+
+    def note(folder: Path, message: str) -> None:
+        found.notes.append(Reject("ingest", printable(folder), "", Reason.NOT_AN_EPISODE.value, message))
+
+    def visit(folder: Path, depth: int) -> bool | None:
+        """Whether `folder` holds an episode (None: already visited)."""
+        real = os.path.realpath(folder)
+        if real in seen:
+            return None
+        seen.add(real)
+        if (folder / MANIFEST).exists() or (folder / MANIFEST).is_symlink():
+            try:
+                str(folder).encode("utf-8")
+            except UnicodeEncodeError:
+                found.problems.append(RejectError("ingest", printable(folder), "", Reason.INVALID_ID,
+                                                  "folder name is not valid UTF-8 (rename it)"))
+                return True
+            found.dirs.append(folder)
+            return True
+        if depth >= MAX_DEPTH:
+            note(folder, f"deeper than {MAX_DEPTH} folders below the raw directory; not searched")
+            return False
+        try:
+            children = sorted((p for p in folder.iterdir() if not p.name.startswith(".") and p.is_dir()),
+                              key=lambda p: os.fsencode(p.name))
+        except OSError as exc:
+            found.problems.append(RejectError("ingest", printable(folder), "", Reason.UNREADABLE,
+                                              f"cannot list folder: {exc.strerror}"))
+            return False
+        held = {child: visit(child, depth + 1) for child in children}
+        if any(held.values()) or depth == 0:
+            for child, has in held.items():
+                if has is False:
+                    note(child, "folder holds no manifest.json (not an episode); skipped")
+        return any(held.values())
+
+    visit(raw_dir, 0)
+    return found
+
+
+def screen_episodes(dirs: list[Path], inputs: InputsConfig) -> tuple[list[RawEpisode], list[RejectError]]:
+    """Read every manifest before anything is written: the episodes to ingest, and the rejected folders.
+
+    A manifest that fails `read_manifest` is rejected here. Two folders with one episode id: the first
+    by path is kept and each later one is a ``duplicate_episode`` reject naming both, so the result
+    does not depend on the order workers finish in.
+    """
+    kept: list[RawEpisode] = []
+    problems: list[RejectError] = []
+    first: dict[str, Path] = {}
+    for folder in sorted(dirs, key=os.fsencode):
+        try:
+            raw = read_manifest(folder, inputs)
+        except RejectError as exc:
+            problems.append(exc)
+            continue
+        if raw.episode_id in first:
+            problems.append(RejectError(
+                "ingest", str(raw.manifest_path), "episode_id", Reason.DUPLICATE_EPISODE,
+                f"episode id {raw.episode_id!r} is also used by {first[raw.episode_id]}, which is kept (the first "
+                f"by path); {folder} is not ingested (give it another id)"))
+            continue
+        first[raw.episode_id] = folder
+        kept.append(raw)
+    return kept, problems
 
 
 # ---------------------------------------------------------------------------- writer
@@ -230,7 +294,7 @@ class RawEpisodeWriter:
         time_unit: str = "ns",
         extra: dict[str, Any] | None = None,
     ):
-        self.final_dir = Path(raw_dir) / episode_id
+        self.final_dir = Path(raw_dir) / check_id(episode_id, "episode id")
         self.tmp_dir = new_tmp_dir(Path(raw_dir), episode_id)
         self.episode_id = episode_id
         self.meta = {
@@ -291,6 +355,7 @@ class RawEpisodeWriter:
         bit_rate: int | None = None,
         crf: int | None = 23,
     ) -> RawCameraWriter:
+        check_id(name, "camera name")
         writer = RawCameraWriter(self.tmp_dir / f"{name}.mp4", fps, width, height, codec, bit_rate, crf)
         self._cameras[name] = (writer, primary or not self._cameras)
         return writer

@@ -11,7 +11,7 @@ from ..config import RobotLogConfig
 from ..errors import RejectError
 from ..schema import ROBOT_REQUIRED, ROBOT_TIME, Reason, Reject
 from .raw import RobotLogSpec
-from .tables import STAGE, check_times, column, read_table, resolve_time_unit, to_ns
+from .tables import STAGE, check_span, column, increasing_rows, read_table, resolve_time_unit, to_ns
 
 
 @dataclass
@@ -44,13 +44,15 @@ def load_robot_log(spec: RobotLogSpec, cfg: RobotLogConfig, manifest_unit: str |
         Reject(STAGE, str(spec.path), f"row {i}", Reason.NON_FINITE.value, "NaN/inf in time or effector/target columns; row dropped")
         for i in np.flatnonzero(~finite)
     ]
-    raw_time = raw_time[finite]
-    required = required[finite]
-    if raw_time.size < 2:
-        raise RejectError(STAGE, str(spec.path), "", Reason.TOO_SHORT, f"robot log has {raw_time.size} usable row(s)")
-    unit = resolve_time_unit(raw_time, manifest_unit or cfg.time_unit, cfg.rate_hz, spec.path, "time")
-    t = to_ns(raw_time, unit)
-    check_times(t, spec.path, "robot log")
+    rows = np.flatnonzero(finite)  # file row of each kept row
+    if rows.size < 2:
+        raise RejectError(STAGE, str(spec.path), "", Reason.TOO_SHORT, f"robot log has {rows.size} usable row(s)")
+    unit = resolve_time_unit(raw_time[rows], manifest_unit or cfg.time_unit, cfg.rate_hz, spec.path, names[ROBOT_TIME])
+    t = to_ns(raw_time[rows], unit, spec.path, names[ROBOT_TIME])
+    ordered = _ordered_rows(t, rows, cfg, spec.path, rejects)
+    rows, t = rows[ordered], t[ordered]
+    check_span(t, cfg.rate_hz, spec.path, "robot log")
+    required = required[rows]
     used = set(names.values())
     extra = {}
     for name in table.column_names:
@@ -60,5 +62,27 @@ def load_robot_log(spec: RobotLogSpec, cfg: RobotLogConfig, manifest_unit: str |
             values = column(table, name, spec.path)
         except RejectError:
             continue  # non-numeric columns (e.g. strings) are not carried
-        extra[name] = values.astype(np.float64)[finite]
+        extra[name] = values.astype(np.float64)[rows]
     return RobotLog(spec.path, t, required[:, :2], required[:, 2:], extra, unit, rejects)
+
+
+def _ordered_rows(t: np.ndarray, rows: np.ndarray, cfg: RobotLogConfig, path: Path, rejects: list[Reject]) -> np.ndarray:
+    """Positions (into `t`) of the rows kept in time order; each dropped row is reported. More than
+    `max_unordered_share` of the log out of order is no stray row but a broken clock: a reject."""
+    keep = increasing_rows(t)
+    if keep.size == t.size:
+        return keep
+    dropped = np.setdiff1d(np.arange(t.size), keep)
+    repeats = np.isin(t[dropped], t[keep])  # same time as a kept row: a duplicate, else out of order
+    share = dropped.size / t.size
+    if share > cfg.max_unordered_share:
+        raise RejectError(
+            STAGE, str(path), f"robot log row {int(rows[dropped[0]])}",
+            Reason.DUPLICATE_TIME if repeats.all() else Reason.NON_MONOTONIC_TIME,
+            f"{dropped.size} of {t.size} rows ({share:.1%}) are out of time order, more than "
+            f"robot_log.max_unordered_share = {cfg.max_unordered_share:g}; times must strictly increase",
+        )
+    for i, repeat in zip(dropped.tolist(), repeats.tolist()):
+        reason, why = (Reason.DUPLICATE_TIME, "repeats a kept row's time") if repeat else (Reason.NON_MONOTONIC_TIME, "is out of time order")
+        rejects.append(Reject(STAGE, str(path), f"row {int(rows[i])}", reason.value, f"time {int(t[i])} {why}; row dropped"))
+    return keep

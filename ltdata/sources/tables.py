@@ -13,6 +13,7 @@ import numpy as np
 import pyarrow as pa
 
 from ..errors import RejectError
+from ..extras import install_line
 from ..schema import NS_PER_S, TIME_UNITS, Reason
 
 STAGE = "ingest"
@@ -40,6 +41,11 @@ def read_table(path: Path, fmt: str, *, topic: str = "") -> pa.Table:
         raise
     except (pa.ArrowInvalid, OSError, ValueError, KeyError, EOFError) as exc:
         raise RejectError(STAGE, str(path), "", Reason.UNREADABLE, f"cannot read {fmt}: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - the MCAP and CDR parsers raise anything on garbage bytes
+        if fmt != "mcap":
+            raise
+        raise RejectError(STAGE, str(path), "", Reason.UNREADABLE,
+                          f"cannot read mcap: {type(exc).__name__}: {exc}") from None
     raise RejectError(STAGE, str(path), "", Reason.UNREADABLE, f"unknown table format {fmt!r}")
 
 
@@ -61,8 +67,9 @@ def _read_mcap(path: Path, topic: str) -> pa.Table:
     """
     try:
         from mcap.reader import make_reader
-    except ImportError:  # pragma: no cover - depends on the optional extra
-        raise RejectError(STAGE, str(path), "", Reason.UNREADABLE, "MCAP logs need `pip install ltdata[mcap]`") from None
+    except ImportError:  # each MCAP episode is a reject; the others go on
+        raise RejectError(STAGE, str(path), "", Reason.UNREADABLE,
+                          f"MCAP logs need the mcap package: {install_line('mcap')}") from None
     decoders = []
     try:
         from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
@@ -117,17 +124,38 @@ def column(table: pa.Table, name: str, path: Path) -> np.ndarray:
     raise RejectError(STAGE, str(path), "", Reason.MISSING_COLUMN, f"column {name!r} is {col.type}, not numeric")
 
 
-def resolve_time_unit(raw: np.ndarray, unit: str, expected_hz: float, path: Path, what: str) -> str:
-    """The unit of a time column: as declared, or for `auto` the one giving a rate near `expected_hz`."""
-    if unit != "auto":
-        return unit
+AUTO_FACTOR = 4.0  # `auto` picks the unit whose rate lies within this factor of the expected rate
+DECLARED_FACTOR = 30.0  # a declared unit whose rate lies farther off is wrong (units differ by 1000x)
+SPAN_FACTOR = 100.0  # a stream spanning this many times what its rows take at the expected rate: a clock jump
+
+
+def _rates(raw: np.ndarray) -> dict[str, float] | None:
+    """The rate each unit implies for these times (from the median positive step), None without two times."""
     diffs = np.diff(raw.astype(np.float64))
     diffs = diffs[diffs > 0]
     if diffs.size == 0:
-        raise RejectError(STAGE, str(path), what, Reason.IMPLAUSIBLE_TIME_UNIT, "cannot infer the time unit from fewer than two increasing times")
+        return None
     step = float(np.median(diffs))
-    rates = {u: 1.0 / (step * scale) for u, scale in TIME_UNITS.items()}
-    fits = [u for u, r in rates.items() if expected_hz / 4 <= r <= expected_hz * 4]
+    return {u: 1.0 / (step * scale) for u, scale in TIME_UNITS.items()}
+
+
+def resolve_time_unit(raw: np.ndarray, unit: str, expected_hz: float, path: Path, what: str) -> str:
+    """The unit of a time column: for `auto` the one giving a rate within 4x of `expected_hz`; a declared
+    unit must give a rate within 30x of it (ms declared for ns times is a reject, not a `no_overlap`)."""
+    rates = _rates(raw)
+    if rates is None:
+        if unit != "auto":
+            return unit
+        raise RejectError(STAGE, str(path), what, Reason.IMPLAUSIBLE_TIME_UNIT, "cannot infer the time unit from fewer than two increasing times")
+    fits = [u for u, r in rates.items() if expected_hz / AUTO_FACTOR <= r <= expected_hz * AUTO_FACTOR]
+    if unit != "auto":
+        if expected_hz / DECLARED_FACTOR <= rates[unit] <= expected_hz * DECLARED_FACTOR:
+            return unit
+        hint = f"; the times look like {fits[0]} ({rates[fits[0]]:.3g} Hz)" if len(fits) == 1 else ""
+        raise RejectError(
+            STAGE, str(path), what, Reason.IMPLAUSIBLE_TIME_UNIT,
+            f"declared time unit {unit!r} gives a rate of {rates[unit]:.3g} Hz, expected about {expected_hz:g} Hz{hint}",
+        )
     if len(fits) != 1:
         shown = ", ".join(f"{u}: {r:.3g} Hz" for u, r in rates.items())
         raise RejectError(
@@ -137,13 +165,41 @@ def resolve_time_unit(raw: np.ndarray, unit: str, expected_hz: float, path: Path
     return fits[0]
 
 
-def to_ns(raw: np.ndarray, unit: str) -> np.ndarray:
+def to_ns(raw: np.ndarray, unit: str, path: Path | None = None, what: str = "") -> np.ndarray:
+    """Times in `unit` as int64 ns; values that do not fit int64 ns are an `implausible_time_unit` reject."""
+    scale = TIME_UNITS[unit] * NS_PER_S
+    if raw.size and float(np.max(np.abs(raw.astype(np.float64)))) * scale >= 2.0**63:
+        raise RejectError(STAGE, str(path or ""), what, Reason.IMPLAUSIBLE_TIME_UNIT,
+                          f"times in {unit!r} overflow int64 nanoseconds (largest {np.max(np.abs(raw)):.4g})")
     if unit == "ns" and raw.dtype.kind in "iu":
         return raw.astype(np.int64)
-    scale = TIME_UNITS[unit] * NS_PER_S
     if raw.dtype.kind in "iu" and float(scale).is_integer():
         return raw.astype(np.int64) * int(scale)
     return np.rint(raw.astype(np.float64) * scale).astype(np.int64)
+
+
+def check_span(t: np.ndarray, expected_hz: float, path: Path, what: str) -> None:
+    """Sorted times whose span is far beyond what their rows take at the expected rate hold a clock jump:
+    a reject before anything sized by the span (the tick grid) is allocated."""
+    if t.size < 2:
+        return
+    span_s = (int(t[-1]) - int(t[0])) / NS_PER_S
+    nominal_s = max(t.size / expected_hz, 1.0)
+    if span_s > SPAN_FACTOR * nominal_s:
+        i = int(np.argmax(np.diff(t)))
+        jump_s = (int(t[i + 1]) - int(t[i])) / NS_PER_S
+        raise RejectError(
+            STAGE, str(path), f"{what} row {i + 1}", Reason.IMPLAUSIBLE_SPAN,
+            f"times span {_duration(span_s)} for {t.size} rows at about {expected_hz:g} Hz ({_duration(t.size / expected_hz)}); "
+            f"the largest jump is {_duration(jump_s)} after row {i}",
+        )
+
+
+def _duration(seconds: float) -> str:
+    for unit, size in (("days", 86400.0), ("h", 3600.0), ("min", 60.0)):
+        if seconds >= size:
+            return f"{seconds / size:.1f} {unit}"
+    return f"{seconds:.3g} s"
 
 
 def check_times(t: np.ndarray, path: Path, what: str) -> None:
@@ -157,3 +213,32 @@ def check_times(t: np.ndarray, path: Path, what: str) -> None:
             STAGE, str(path), f"{what} row {i}", reason,
             f"time {t[i]} follows {t[i - 1]} ({int(bad.size)} such rows); times must strictly increase",
         )
+
+
+def increasing_rows(t: np.ndarray) -> np.ndarray:
+    """Indices of a longest strictly increasing subsequence of `t`: the fewest rows to drop so that
+    the rest is in time order (one swapped pair loses one row, one row jumped ahead loses only it, a
+    repeated row loses its later copy). Patience sorting, run backwards over the negated times so that
+    among equal times the first one is kept."""
+    if t.size < 2 or np.all(np.diff(t) > 0):
+        return np.arange(t.size)
+    import bisect
+
+    values = (-t[::-1]).tolist()
+    tails: list[int] = []  # tails[k]: smallest last value of an increasing run of length k + 1
+    tail_at: list[int] = []
+    prev = np.full(t.size, -1, np.int64)
+    for i, v in enumerate(values):
+        k = bisect.bisect_left(tails, v)
+        if k == len(tails):
+            tails.append(v)
+            tail_at.append(i)
+        else:
+            tails[k], tail_at[k] = v, i
+        prev[i] = tail_at[k - 1] if k else -1
+    chain = []
+    i = tail_at[-1]
+    while i >= 0:
+        chain.append(t.size - 1 - i)
+        i = int(prev[i])
+    return np.asarray(chain, np.int64)

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import RejectError
 from ..schema import Reason
-from .mp4_index import MP4_SUFFIXES, read_mp4_track
+from .mp4_index import MP4_SUFFIXES, Mp4Track, cut_box, read_mp4_track
 from .tables import STAGE
 
 
@@ -55,40 +55,98 @@ def _open(path: Path):
     return container
 
 
-def _index_pts(path: Path, stream) -> np.ndarray | None:
-    """PTS from an MP4/MOV's sample tables when they agree with what FFmpeg sees, else None."""
+def _mp4_track(path: Path) -> Mp4Track | None:
+    """An MP4/MOV's video track from its sample tables (None for other containers, or tables this
+    reader cannot use). Either way a cut file is a reject naming it, whichever way the PTS are then
+    read: sample data past the end of the file when the tables say where it lies, else (fragmented
+    files) a top-level box that runs past the end."""
     if path.suffix.lower() not in MP4_SUFFIXES:
         return None
     try:
         track = read_mp4_track(path)
     except (struct.error, ValueError, OSError):
-        return None  # malformed tables: the demux reports what is wrong
-    if track is None or stream.time_base != Fraction(1, track.timescale) or stream.frames != track.pts.size:
+        track = None  # malformed tables: the demux reports what is wrong
+    if track is not None:
+        past = track.first_sample_past_eof()
+        if past is not None:
+            raise RejectError(STAGE, str(path), f"packet {past}", Reason.CORRUPT_CONTAINER,
+                              f"truncated container: sample {past} of {track.n_samples} lies past the end of the file")
+        return track
+    cut = cut_box(path)
+    if cut is not None:
+        kind, at, end, size = cut
+        raise RejectError(STAGE, str(path), f"byte {at}", Reason.CORRUPT_CONTAINER,
+                          f"truncated container: its {kind!r} box at byte {at} runs to byte {end}, the file ends at {size}")
+    return None
+
+
+def _table_pts(stream, track: Mp4Track | None) -> np.ndarray | None:
+    """The tables' PTS when they describe the track exactly as FFmpeg reports it, else None."""
+    if track is None or track.pts is None or stream.time_base != Fraction(1, track.timescale) or stream.frames != track.n_samples:
         return None
-    past = track.first_sample_past_eof()
-    if past is not None:
-        raise RejectError(STAGE, str(path), f"packet {past}", Reason.CORRUPT_CONTAINER,
-                          f"truncated container: sample {past}'s data lies past the end of the file")
     return track.pts
 
 
-def probe_video(path: Path) -> VideoInfo:
-    """Frame PTS without decoding: from an MP4/MOV's sample tables, else from the demuxed packets;
-    container faults become rejects."""
+@dataclass(frozen=True)
+class _Packets:
+    pts: np.ndarray  # int64, demux order
+    end: int  # largest pts + duration
+
+
+def _demux(path: Path, container, stream) -> _Packets:
     import av
 
+    pts: list[int] = []
+    end = 0
+    try:
+        for packet in container.demux(stream):
+            if packet.pts is None:  # the flush packet
+                continue
+            pts.append(packet.pts)
+            end = max(end, packet.pts + (packet.duration or 0))
+    except av.error.FFmpegError as exc:
+        raise RejectError(STAGE, str(path), f"packet {len(pts)}", Reason.CORRUPT_CONTAINER,
+                          f"truncated or corrupt container: {exc}") from None
+    return _Packets(np.asarray(pts, np.int64), end)
+
+
+def _check_complete(path: Path, container, stream, packets: _Packets, declared_count: int) -> None:
+    """A demux that ends early ends quietly: compare what was read with what the container declares
+    (sample count, else duration). Muxers differ on whether a duration counts from the first PTS, so
+    only packets ending before both readings (by 1.5 frames) are a cut."""
+    n = packets.pts.size
+    if declared_count and n < declared_count:
+        raise RejectError(STAGE, str(path), f"packet {n}", Reason.CORRUPT_CONTAINER,
+                          f"truncated container: it declares {declared_count} frames, only {n} can be read")
+    if n < 2:
+        return
+    tb = float(stream.time_base)
+    if stream.duration:
+        duration, start = stream.duration * tb, (stream.start_time or 0) * tb
+    elif container.duration:
+        duration, start = container.duration / 1e6, (container.start_time or 0) / 1e6
+    else:
+        return  # nothing declared (e.g. live Matroska): what was read is all that can be known
+    frame_s = float(np.median(np.diff(np.sort(packets.pts)))) * tb
+    end = packets.end * tb
+    if end < min(duration, start + duration) - 1.5 * frame_s:
+        raise RejectError(STAGE, str(path), f"packet {n}", Reason.CORRUPT_CONTAINER,
+                          f"truncated container: it declares {duration:.3f} s, its packets end at {end:.3f} s")
+
+
+def probe_video(path: Path) -> VideoInfo:
+    """Frame PTS without decoding: from an MP4/MOV's sample tables, else from the demuxed packets
+    checked against what the container declares; container faults become rejects."""
     container = _open(path)
     try:
         stream = container.streams.video[0]
-        arr = _index_pts(path, stream)
+        track = _mp4_track(path)
+        arr = _table_pts(stream, track)
         if arr is None:
-            pts: list[int | None] = []
-            try:
-                pts.extend(packet.pts for packet in container.demux(stream))
-            except av.error.FFmpegError as exc:
-                raise RejectError(STAGE, str(path), f"packet {len(pts)}", Reason.CORRUPT_CONTAINER,
-                                  f"truncated or corrupt container: {exc}") from None
-            arr = [p for p in pts if p is not None]  # the flush packet has no PTS
+            packets = _demux(path, container, stream)
+            # an MP4's tables were checked above (exactly); other containers by their declared count
+            _check_complete(path, container, stream, packets, 0 if track else int(stream.frames or 0))
+            arr = packets.pts
         arr = np.sort(np.asarray(arr, dtype=np.int64))
         if not arr.size:
             raise RejectError(STAGE, str(path), "", Reason.NO_FRAMES, "video has zero frames")

@@ -47,6 +47,7 @@ from ..store import (
     hash_file,
     new_tmp_dir,
     replace_dir,
+    with_store_lock,
 )
 from ..sync.align import Aligned
 from .ingest import EPISODE_TABLE_SCHEMA, RUN_TABLE_SCHEMA, run_rows, steps_table
@@ -334,6 +335,7 @@ def _dataset_hash(ds_dir: Path) -> str:
     return fingerprint({"files": parts})
 
 
+@with_store_lock("out")  # one writer per store, as plain ingest
 def import_rlds(rlds_dir: str | Path, out: str | Path, pipeline: Pipeline, *, strict: bool = False,
                 progress: Callable[[int, int], None] | None = None) -> RldsImportReport:
     """Import every episode of the RLDS dataset at `rlds_dir` into the store at `out`."""

@@ -14,17 +14,20 @@ workers for both). The
 parent consumes the results in plan order, so the output is the same for any ``--workers``.
 
 Files: everything happens in ``.<out>.partial/`` beside the output; finished store episodes
-are kept there (keyed by a fingerprint), so a killed publish resumes where it stopped; the
-finished dataset is renamed into place. Episodes whose frames cannot be decoded are rejected
-(store rejects, stage ``publish``); the rest is published.
+are kept there (keyed by a fingerprint, as JSON and Parquet: nothing read back from disk is
+unpickled), so a killed publish resumes where it stopped; the finished dataset is renamed into
+place. One publish writes an output at a time: the lock ``.<out>.lock`` beside it is held from
+the first check to the final rename. Episodes whose frames cannot be decoded, or whose values are
+not finite float32 (``non_finite``), are rejected (store rejects, stage ``publish``); the rest is
+published.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
-import pickle
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,16 +39,24 @@ import pyarrow.parquet as pq
 
 from .. import schema
 from ..config import Pipeline
-from ..errors import LtdataError, RejectError, StrictError
+from ..errors import InputError, LtdataError, OutputError, RejectError, StrictError
 from ..executor import Executor, LocalExecutor
 from ..formats import lerobot as lr
 from ..formats import rlds as rlds_format
 from ..frames import Resize, iter_frames
+from ..ids import check_id, id_problem, safe_child
+from ..locks import exclusive_lock
 from ..schema import Reason, Reject
-from ..store import Store, atomic_write_bytes, fingerprint, replace_dir
+from ..store import Store, atomic_write_bytes, atomic_write_parquet, fingerprint, new_tmp_dir, replace_dir
 
 STAGE = "publish"
 PARTIAL_SUFFIX = ".partial"
+RESULT_FILE = "result.json"  # a finished store episode in the work folder; its vectors in VECTORS_FILE
+VECTORS_FILE = "vectors.parquet"
+RESULT_VERSION = 1
+FLOAT32_MAX = float(np.finfo(np.float32).max)  # larger values would be published as inf
+# Write failures of the output's file system (full, quota, read-only, file too large, I/O): one clear error.
+WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG, errno.EIO)
 
 
 # ---------------------------------------------------------------------------- the plan
@@ -84,7 +95,7 @@ def plan_episodes(store: Store, layout: str, validation_share: float) -> tuple[l
     seg_file = str(store.root / "segments.parquet")
     if layout == "segments":
         if segments is None:
-            raise LtdataError(f"{store.root}: no segments.parquet; run `ltdata relabel-join` first, "
+            raise InputError(f"{store.root}: no segments.parquet; run `ltdata relabel-join` first, "
                               "or publish whole runs with --layout collect")
         for s in segments.to_pylist():
             where = s["segment_id"]
@@ -130,7 +141,7 @@ class EpisodeSink(Protocol):
     def add_frame(self, camera: str, rgb: np.ndarray) -> None: ...
 
     def finish(self, episode: PublishedEpisode) -> dict[str, Any]:
-        """Close and return picklable artifacts for the writer; files it made are listed under
+        """Close and return JSON-able artifacts for the writer; files it made are listed under
         "pieces" as {name: {"path": ...}} (a resume checks they still exist). `episode`
         holds everything but the artifacts, for formats that serialize whole episodes in the worker."""
 
@@ -291,15 +302,21 @@ class LeRobotFormat:
             for i, s in enumerate(old_side.column("split").to_pylist()):
                 splits[s].append(i)
         writer = lr.DatasetWriter(root, spec, existing)
-        for ep in episodes:
-            cols = {f.lerobot: ep.vectors[f.store] for f in schema.VECTOR_FEATURES}
-            cols.update({schema.lerobot_extra_key(c): ep.vectors[f"extra.{c}"] for c in job.extras})
-            videos = {schema.lerobot_image_key(c): lr.VideoSpan(Path(v["path"]), v["start"])
-                      for c, v in ep.artifacts["pieces"].items()}
-            hists = {schema.lerobot_image_key(c): h for c, h in ep.image_hists.items()}
-            index = writer.add(lr.EpisodeData(ep.planned.task, ep.length, cols, videos, hists, ep.sidecar))
-            splits[ep.planned.split].append(index)
-        writer.close()
+        try:
+            for ep in episodes:
+                cols = {f.lerobot: ep.vectors[f.store] for f in schema.VECTOR_FEATURES}
+                cols.update({schema.lerobot_extra_key(c): ep.vectors[f"extra.{c}"] for c in job.extras})
+                videos = {schema.lerobot_image_key(c): lr.VideoSpan(Path(v["path"]), v["start"])
+                          for c, v in ep.artifacts["pieces"].items()}
+                hists = {schema.lerobot_image_key(c): h for c, h in ep.image_hists.items()}
+                index = writer.add(lr.EpisodeData(ep.planned.task, ep.length, cols, videos, hists, ep.sidecar))
+                splits[ep.planned.split].append(index)
+            writer.close()
+        except BaseException:
+            writer.abort()
+            raise
+        if writer.ep_index == (existing.episodes if existing else 0):
+            return {"episodes": 0, "frames": 0, "tasks": 0, "splits": {}}  # every episode was rejected
         lr.write_tasks(root, writer.tasks)
         split_ranges = {k: _ranges(v) for k, v in splits.items() if v}
         lr.write_info(root, spec, writer.ep_index, writer.frame_index, len(writer.tasks), split_ranges)
@@ -372,13 +389,9 @@ class SourceResult:
 
 def publish_source(task: SourceTask) -> SourceResult:
     """Decode one store episode once and produce every output episode cut from it (or rejects)."""
-    done = task.work_dir / "result.pkl"
-    if done.exists():
-        prev: SourceResult = pickle.loads(done.read_bytes())
-        if prev.fingerprint == task.fingerprint and all(Path(v["path"]).exists() for e in prev.episodes
-                                                         for v in e.artifacts.get("pieces", {}).values()):
-            prev.resumed = True
-            return prev
+    prev = load_result(task.work_dir, task.fingerprint)
+    if prev is not None:
+        return prev
     if task.work_dir.exists():
         shutil.rmtree(task.work_dir)
     task.work_dir.mkdir(parents=True)
@@ -386,11 +399,71 @@ def publish_source(task: SourceTask) -> SourceResult:
         result = _publish_source(task)
     except RejectError as exc:
         shutil.rmtree(task.work_dir, ignore_errors=True)
-        rejects = [Reject(STAGE, exc.reject.file, f"{p.key} ({exc.reject.record})" if exc.reject.record else p.key,
-                          exc.reject.reason, exc.reject.message) for p in task.episodes]
-        return SourceResult(task.episode_id, [], rejects, task.fingerprint)
-    atomic_write_bytes(done, pickle.dumps(result))
+        return _rejected(task, exc.reject)
+    save_result(task.work_dir, result)
     return result
+
+
+def _rejected(task: SourceTask, why: Reject) -> SourceResult:
+    """Every output episode of the task rejected for one reason."""
+    rejects = [Reject(STAGE, why.file, f"{p.key} ({why.record})" if why.record else p.key, why.reason, why.message)
+               for p in task.episodes]
+    return SourceResult(task.episode_id, [], rejects, task.fingerprint)
+
+
+def _lost(task: SourceTask, why: str) -> SourceResult:
+    """The executor's report of a task whose worker died or ran past its limit."""
+    steps = str(Store(task.store_root).steps_path(task.episode_id))
+    return _rejected(task, Reject(STAGE, steps, "", Reason.TIMEOUT.value, f"publishing store episode {why}"))
+
+
+# ---------------------------------------------------------------------------- finished store episodes on disk
+
+
+def save_result(work_dir: Path, result: SourceResult) -> None:
+    """A finished store episode, for a resume: its vectors as float64 Parquet (exact), the rest as JSON.
+
+    Never pickle: the work folder is read back, and unpickling a file runs whatever code it names.
+    The JSON is written last, so it marks a complete result."""
+    eps = result.episodes
+    cols: dict[str, pa.Array] = {
+        "episode": pa.array(np.repeat(np.arange(len(eps), dtype=np.int32), [e.length for e in eps]), pa.int32())}
+    for name in sorted(eps[0].vectors) if eps else []:
+        v = np.concatenate([e.vectors[name] for e in eps])
+        cols[name] = pa.FixedSizeListArray.from_arrays(pa.array(v.ravel(), pa.float64()), v.shape[1])
+    atomic_write_parquet(work_dir / VECTORS_FILE, pa.table(cols))
+    doc = {"version": RESULT_VERSION, "episode_id": result.episode_id, "fingerprint": result.fingerprint,
+           "frames_decoded": result.frames_decoded, "rejects": [r.to_dict() for r in result.rejects],
+           "episodes": [{"planned": asdict(e.planned), "length": e.length, "artifacts": e.artifacts,
+                         "sidecar": e.sidecar, "image_hists": {cam: h.tolist() for cam, h in e.image_hists.items()}}
+                        for e in eps]}
+    atomic_write_bytes(work_dir / RESULT_FILE, json.dumps(doc).encode())  # key order kept: the sidecar's columns
+
+
+def load_result(work_dir: Path, fingerprint_: str) -> SourceResult | None:
+    """The result `save_result` left, when it is complete, of this fingerprint, and its pieces still exist."""
+    try:
+        doc = json.loads((work_dir / RESULT_FILE).read_text())
+        if not isinstance(doc, dict) or doc.get("version") != RESULT_VERSION or doc.get("fingerprint") != fingerprint_:
+            return None
+        table = pq.read_table(work_dir / VECTORS_FILE)
+        vectors = {name: _vec(table, name) for name in table.column_names if name != "episode"}
+        episodes, offset = [], 0
+        for e in doc["episodes"]:
+            n = int(e["length"])
+            episodes.append(PublishedEpisode(
+                PlannedEpisode(**e["planned"]), n, {k: v[offset:offset + n] for k, v in vectors.items()},
+                {cam: np.asarray(h, np.int64) for cam, h in e["image_hists"].items()}, e["artifacts"], e["sidecar"]))
+            offset += n
+        if offset != table.num_rows:
+            return None
+        rejects = [Reject(**r) for r in doc["rejects"]]
+    except (OSError, ValueError, KeyError, TypeError, pa.ArrowException):  # none, incomplete or foreign: redo the work
+        return None
+    if not all(Path(v["path"]).exists() for e in episodes for v in e.artifacts.get("pieces", {}).values()):
+        return None
+    return SourceResult(doc["episode_id"], episodes, rejects, fingerprint_, resumed=True,
+                        frames_decoded=int(doc.get("frames_decoded", 0)))
 
 
 def _vec(table: pa.Table, name: str) -> np.ndarray:
@@ -399,6 +472,17 @@ def _vec(table: pa.Table, name: str) -> np.ndarray:
         flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
         return flat.reshape(len(col), col.type.list_size).astype(np.float64)
     return col.to_numpy(zero_copy_only=False).astype(np.float64).reshape(-1, 1)
+
+
+def _non_finite(vectors: dict[str, np.ndarray], sel: np.ndarray, p: PlannedEpisode) -> str | None:
+    """Why an output episode's values cannot be published (NaN, inf, or beyond float32), else None."""
+    for name, v in vectors.items():
+        bad = ~(np.abs(v[sel]) <= FLOAT32_MAX)  # NaN compares False
+        if bad.any():
+            row, col = (int(x) for x in np.argwhere(bad)[0])
+            return (f"{name}[{col}] = {float(v[sel][row, col])!r} at step {p.first_step + row} of run {p.run}: "
+                    f"not a finite float32 (NaN, inf, or beyond {FLOAT32_MAX:.4g})")
+    return None
 
 
 def _publish_source(task: SourceTask) -> SourceResult:
@@ -423,15 +507,27 @@ def _publish_source(task: SourceTask) -> SourceResult:
             raise RejectError(STAGE, steps_file, "", Reason.MISSING_COLUMN, f"no frames of camera {cam!r}")
     vectors_all = {f.store: _vec(steps, f.store) for f in schema.VECTOR_FEATURES}
     vectors_all.update({f"extra.{c}": _vec(steps, f"extra.{c}") for c in job.extras})
-    sinks = task.format.sinks(job, task.work_dir, task.episodes)
-    hists = [{cam: np.zeros((3, 256), np.int64) for cam in job.cameras} for _ in task.episodes]
+    rejects: list[Reject] = []
+    kept = []
+    for p, sel in zip(task.episodes, rows):
+        why = _non_finite(vectors_all, sel, p)
+        if why is None:
+            kept.append((p, sel))
+        else:  # never published: LeRobot would store inf, stats.json Infinity/NaN
+            rejects.append(Reject(STAGE, steps_file, p.key, Reason.NON_FINITE.value, why))
+    if not kept:
+        return SourceResult(eid, [], rejects, task.fingerprint)
+    episodes = tuple(p for p, _ in kept)
+    rows = [sel for _, sel in kept]
+    sinks = task.format.sinks(job, task.work_dir, episodes)
+    hists = [{cam: np.zeros((3, 256), np.int64) for cam in job.cameras} for _ in episodes]
     resize = Resize(job.width, job.height, job.interpolation)
     decoded = 0
     try:
         for cam in job.cameras:
             fi_all = steps.column(schema.frame_index_col(cam)).to_numpy()
             wants = [fi_all[sel] for sel in rows]
-            for p, w in zip(task.episodes, wants):
+            for p, w in zip(episodes, wants):
                 if np.any(np.diff(w) < 0) or np.any(w < 0):
                     raise RejectError(STAGE, steps_file, p.key, Reason.STORE_MISMATCH,
                                       f"camera {cam}: frame indices are not increasing")
@@ -450,9 +546,9 @@ def _publish_source(task: SourceTask) -> SourceResult:
         for s in sinks:
             s.abort()
         raise
-    out, rejects = [], []
+    out = []
     latency = {cam: meta["cameras"][cam]["latency"]["latency_s"] for cam in job.cameras}
-    for p, sel, sink, hist in zip(task.episodes, rows, sinks, hists):
+    for p, sel, sink, hist in zip(episodes, rows, sinks, hists):
         side = {"key": p.key, "split": p.split, "source_episode_id": eid, "run": p.run,
                 "first_step": p.first_step, "last_step": p.last_step, "task": p.task,
                 "latency_s": json.dumps(latency, sort_keys=True),
@@ -502,6 +598,11 @@ def _job(store: Store, pipeline: Pipeline, sources: list[str]) -> Job:
                           "fps (re-ingest with an integer --control-rate)")
     eps = {r["episode_id"]: r for r in store.episodes().to_pylist()}
     cameras = tuple(eps[sources[0]]["cameras"]) if sources else ()
+    for cam in cameras:  # camera names become video folders and file names
+        try:
+            check_id(cam, "camera name")
+        except LtdataError as exc:
+            raise InputError(f"{store.root}: episode {sources[0]!r}: {exc}") from None
     extras: set[str] | None = None
     for eid in sources:
         cols = {c[len("extra."):] for c in pq.read_schema(store.steps_path(eid)).names if c.startswith("extra.")}
@@ -528,7 +629,10 @@ def publish(
     strict: bool = False,
     progress: Callable[[int, int], None] | None = None,
 ) -> PublishReport:
-    """Publish the store at `store_dir` as a dataset at `out` (see the module docstring)."""
+    """Publish the store at `store_dir` as a dataset at `out` (see the module docstring).
+
+    Holds the output's lock (``.<out>.lock`` beside it) from the first look at `out` to the final
+    rename, so a second publish into the same `out` is refused (LockedError) instead of racing it."""
     store = Store.open(store_dir)
     out = Path(out).resolve()
     if fmt not in FORMATS:
@@ -536,11 +640,69 @@ def publish(
     format_ = FORMATS[fmt]
     if hasattr(format_, "bind"):  # formats configured by their own pipeline section (rlds)
         format_ = format_.bind(pipeline, store)
+    if not 0.0 <= pipeline.publish.validation_share < 1.0:
+        raise LtdataError(f"publish.validation_share {pipeline.publish.validation_share} must be in [0, 1)")
+    check_output_folder(out)
+    with exclusive_lock(out, "dataset", beside=True):
+        try:
+            return _publish(store, out, pipeline, fmt, format_, append, executor or LocalExecutor(1), strict, progress)
+        except OSError as exc:
+            if exc.errno not in WRITE_ERRNOS:
+                raise
+            where = f" ({exc.filename})" if exc.filename else ""
+            raise OutputError(f"{out}: cannot write the dataset: {os.strerror(exc.errno)}{where}; nothing was replaced "
+                              "(the work so far is kept for a resume)") from None
+
+
+def check_output_folder(out: Path) -> None:
+    """`out` (a dataset folder to write) and its nearest existing ancestor must be folders, not files."""
+    for path in (out, *out.parents):
+        if path.exists():
+            if not path.is_dir():
+                raise OutputError(f"{path}: is a file, not a folder; --out names the dataset folder to write")
+            return
+
+
+def merge_datasets(sources: list[Path], out: str | Path) -> dict[str, Any]:
+    """`ltdata merge`: LeRobot datasets merged (``lerobot.merge``) in a temporary folder beside `out`, then
+    renamed into place, under `out`'s lock (the one publish takes). `out` must not exist or be empty."""
+    if len(sources) < 2:
+        raise LtdataError("merge needs at least two datasets")
+    out = Path(out).resolve()
+    check_output_folder(out)
+    with exclusive_lock(out, "dataset", beside=True):
+        if out.exists() and any(out.iterdir()):
+            raise OutputError(f"{out}: exists and is not empty")
+        tmp = new_tmp_dir(out.parent, out.name)
+        try:
+            summary = lr.merge([Path(p) for p in sources], tmp)
+            replace_dir(tmp, out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    return summary
+
+
+def _safe_sources(planned: list[PlannedEpisode], store: Store) -> tuple[list[PlannedEpisode], list[Reject]]:
+    """Store episode ids become work-folder names: an id outside the id rule (an old store) is rejected."""
+    keep, rejects = [], []
+    for p in planned:
+        problem = id_problem(p.source)
+        if problem is None:
+            keep.append(p)
+        else:
+            rejects.append(Reject(STAGE, str(store.root / "episodes.parquet"), p.key, Reason.INVALID_ID.value,
+                                  f"store episode id {problem}"))
+    return keep, rejects
+
+
+def _publish(store: Store, out: Path, pipeline: Pipeline, fmt: str, format_: DatasetFormat, append: bool,
+             executor: Executor, strict: bool, progress: Callable[[int, int], None] | None) -> PublishReport:
     settings = {"format_settings": format_.settings()} if hasattr(format_, "settings") else {}
     cfg = pipeline.publish
-    if not 0.0 <= cfg.validation_share < 1.0:
-        raise LtdataError(f"publish.validation_share {cfg.validation_share} must be in [0, 1)")
     planned, rejects = plan_episodes(store, cfg.layout, cfg.validation_share)
+    planned, unsafe = _safe_sources(planned, store)
+    rejects += unsafe
     store_eps = {r["episode_id"]: r for r in store.episodes().to_pylist()}
     if append:
         if not format_.is_dataset(out):
@@ -566,11 +728,7 @@ def publish(
             "validation_share": cfg.validation_share, "job": job_dict, "collect_task": schema.LEROBOT_COLLECT_TASK,
             "split_rule": "blake2b-64(store episode id) / 2**64 < validation_share -> validation"}
     old_info = out / lr.SIDECAR_DIR / "info.json"
-    if not append and old_info.exists() and json.loads(old_info.read_text()).get("ltdata_fingerprint") == ds_fp:
-        summary = _existing_summary(out)
-        return PublishReport(out, fmt, cfg.layout, summary["episodes"], summary["frames"], summary["tasks"], summary["splits"],
-                             0, 0, True, rejects)
-    if append and not planned:
+    if (append and not planned) or (not append and _sidecar_fingerprint(old_info) == ds_fp):
         summary = _existing_summary(out)
         return PublishReport(out, fmt, cfg.layout, summary["episodes"], summary["frames"], summary["tasks"], summary["splits"],
                              0, 0, True, rejects)
@@ -584,8 +742,8 @@ def publish(
         eps = tuple(by_source[eid])
         fp = fingerprint({"job": job_dict, "format": fmt, "episodes": [asdict(p) for p in eps], **settings},
                          [store_eps[eid]["fingerprint"]])
-        tasks.append(SourceTask(store.root, eid, eps, job, format_, partial / "pieces" / eid, fp))
-    results = _in_order(executor or LocalExecutor(1), tasks)
+        tasks.append(SourceTask(store.root, eid, eps, job, format_, safe_child(partial / "pieces", eid), fp))
+    results = _in_order(executor, tasks)
     stats = {"resumed": 0, "new": 0}
 
     def episodes() -> Iterator[PublishedEpisode]:
@@ -607,12 +765,20 @@ def publish(
     if summary["episodes"] == 0:
         shutil.rmtree(partial, ignore_errors=True)
         first = f" (first: {rejects[0]})" if rejects else ""
-        raise LtdataError(f"{store.root}: nothing to publish: every planned episode was rejected{first}")
+        raise InputError(f"{store.root}: nothing to publish: every planned episode was rejected{first}")
     replace_dir(root, out)
     shutil.rmtree(partial, ignore_errors=True)
     store.write_rejects(STAGE, rejects)
     return PublishReport(out, fmt, cfg.layout, summary["episodes"], summary["frames"], summary["tasks"],
                          summary["splits"], stats["new"], stats["resumed"], False, rejects)
+
+
+def _sidecar_fingerprint(path: Path) -> str | None:
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return info.get("ltdata_fingerprint") if isinstance(info, dict) else None
 
 
 def _existing_summary(out: Path) -> dict[str, Any]:
@@ -627,7 +793,7 @@ def _in_order(executor: Executor, tasks: list[SourceTask]) -> Iterator[SourceRes
     pending: dict[str, SourceResult] = {}
     order = iter(t.episode_id for t in tasks)
     want = next(order, None)
-    for res in executor.map_unordered(publish_source, tasks):
+    for res in executor.map_unordered(publish_source, tasks, on_failure=_lost):
         pending[res.episode_id] = res
         while want is not None and want in pending:
             yield pending.pop(want)

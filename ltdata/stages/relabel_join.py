@@ -27,12 +27,18 @@ import pyarrow.parquet as pq
 
 from ..config import LabelsConfig
 from ..errors import LtdataError, StrictError
+from ..ids import id_problem
+from ..locks import exclusive_lock
 from ..labels.readers import LABEL_INPUT_SCHEMA, STAGE, read_label_file
 from ..labels.text import clean_encoded, cleaning_spec
 from ..labels.timeline import Timelines, load_index
 from ..schema import NS_PER_S, Reason, Reject
 from ..store import SEGMENT_SCHEMA, SEGMENTS_FILE, SEGMENTS_META_FILE, Store, atomic_write_json, atomic_write_parquet, fingerprint, hash_file
 
+# Label times beyond these are no time on a collect video (11.6 days, a billion frames): bad_range. They
+# also bound every later step, so nanosecond times stay far inside int64.
+MAX_LABEL_TIME_S = 1e6
+MAX_LABEL_FRAME = 1e9
 LABELS_FILE = "segment_labels.parquet"  # every accepted label piece, before duplicates are merged
 META_FILE = SEGMENTS_META_FILE
 META_VERSION = 1
@@ -156,6 +162,27 @@ def _record(row: int, label_id: str | None) -> str:
     return f"row {row}" + (f" ({label_id})" if label_id else "")
 
 
+def _unsafe_ids(episode_ids: pa.ChunkedArray, code: np.ndarray) -> np.ndarray:
+    """Per label: its episode id is not in the store and breaks the id rule (ltdata/ids.py); the rule
+    is applied once per distinct unknown id."""
+    out = np.zeros(code.size, bool)
+    unknown = np.flatnonzero(code < 0)
+    if unknown.size:
+        enc = episode_ids.take(pa.array(unknown)).combine_chunks().dictionary_encode()
+        bad = np.array([v is not None and id_problem(v) is not None for v in enc.dictionary.to_pylist()] + [False])
+        out[unknown] = bad[enc.indices.fill_null(-1).to_numpy()]
+    return out
+
+
+def _range_problem(start: float, end: float, limit: float, is_frame: bool) -> str:
+    unit = "frame" if is_frame else "s"
+    if not (np.isfinite(start) and np.isfinite(end)):
+        return f"start {start:g} / end {end:g}: not a number (empty, NaN or inf)"
+    if max(abs(start), abs(end)) > limit:
+        return f"start {start:g} / end {end:g} ({unit}) is beyond +-{limit:g} {unit}: not a time on a collect video"
+    return f"end {end:g} <= start {start:g}"
+
+
 def _capture_range(timelines: Timelines, e: np.ndarray, is_frame: np.ndarray, f0: np.ndarray, f1: np.ndarray,
                    s_ns: np.ndarray, e_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Capture times of each label's first and last frame (frames given, or the frames shown at
@@ -183,25 +210,36 @@ def map_labels(labels: pa.Table, episode_ids: list[str], timelines: Timelines, r
     is_frame = pc.fill_null(pc.equal(unit, "frame"), False).to_numpy(zero_copy_only=False)
     no_unit = pc.is_null(unit).to_numpy(zero_copy_only=False)
     raw_text, text = clean_encoded(labels.column("instruction_raw"), nfkc=config.nfkc, lowercase=config.lowercase)
-    text_len = np.append(pc.utf8_length(text.dictionary).to_numpy(), 0)
-    empty = text_len[text.indices.fill_null(-1).to_numpy()] == 0  # null text: -1 -> the appended 0
+    text_code = text.indices.fill_null(-1).to_numpy()  # null text: -1 -> the appended 0 below
+    empty = np.append(pc.utf8_length(text.dictionary).to_numpy(), 0)[text_code] == 0
+    text_bytes = np.append(pc.binary_length(text.dictionary).to_numpy(), 0)[text_code]
     v = _Verdicts(n)
+    bad_ids = _unsafe_ids(labels.column("episode_id"), code)
+    v.mark(bad_ids, Reason.INVALID_ID, lambda i: f"episode_id {id_problem(labels.column('episode_id')[i].as_py())}")
     v.mark(code < 0, Reason.UNKNOWN_EPISODE, lambda i: f"episode {labels.column('episode_id')[i].as_py()!r} is not in the store")
     v.mark(no_unit, Reason.BAD_TIME_UNIT, lambda i: "unit is not one of s|frame")
+    limit = np.where(is_frame, MAX_LABEL_FRAME, MAX_LABEL_TIME_S)
     with np.errstate(invalid="ignore"):
-        v.mark(~np.isfinite(start) | ~np.isfinite(end) | ~(end > start), Reason.BAD_RANGE,
-               lambda i: f"end {end[i]:g} <= start {start[i]:g}" if np.isfinite(start[i]) and np.isfinite(end[i]) else "start/end is not a number")
+        finite = np.isfinite(start) & np.isfinite(end)
+        huge = finite & ((np.abs(start) > limit) | (np.abs(end) > limit))
+        v.mark(~finite | huge | ~(end > start), Reason.BAD_RANGE,
+               lambda i: _range_problem(start[i], end[i], limit[i], is_frame[i]))
     v.mark(empty, Reason.EMPTY_TEXT, lambda i: f"instruction {labels.column('instruction_raw')[i].as_py()!r} is empty after cleaning")
+    v.mark(text_bytes > config.max_instruction_bytes, Reason.TEXT_TOO_LONG,
+           lambda i: f"instruction is {text_bytes[i]} UTF-8 bytes after cleaning (labels.max_instruction_bytes "
+                     f"{config.max_instruction_bytes}: the Language-Table instruction field)")
 
     e = np.where(code >= 0, code, 0)
     tol_ns = int(round(config.clip_tolerance_s * NS_PER_S))
     frame_ns = timelines.frame_ns[e]
     last_frame = timelines.n_frames[e] - 1
+    # Rejected labels compute on 0 from here on; the others are bounded times, so nanoseconds fit int64.
+    start_v, end_v = np.where(v.ok, start, 0.0), np.where(v.ok, end, 0.0)
     # Overhang beyond the video, in ns, then the frames shown at start and end.
-    s_ns = np.rint(np.nan_to_num(start) * NS_PER_S).astype(np.int64)
-    e_ns = np.rint(np.nan_to_num(end) * NS_PER_S).astype(np.int64)
-    f0 = np.rint(np.nan_to_num(start)).astype(np.int64)
-    f1 = np.rint(np.nan_to_num(end)).astype(np.int64)
+    s_ns = np.rint(start_v * NS_PER_S).astype(np.int64)
+    e_ns = np.rint(end_v * NS_PER_S).astype(np.int64)
+    f0 = np.rint(start_v).astype(np.int64)
+    f1 = np.rint(end_v).astype(np.int64)
     over_lo = np.where(is_frame, np.maximum(0, -f0) * frame_ns, np.maximum(0, -s_ns))
     over_hi = np.where(is_frame, np.maximum(0, f1 - last_frame) * frame_ns,
                        np.maximum(0, e_ns - (timelines.video_end_ns[e] + frame_ns)))
@@ -429,14 +467,30 @@ def relabel_join(
     replace: bool = False,
     progress: Callable[[str, int], None] | None = None,
 ) -> RelabelReport:
-    """Join label files into the store's segments table (adding to earlier batches unless `replace`)."""
+    """Join label files into the store's segments table (adding to earlier batches unless `replace`).
+
+    Holds the store's lock for the whole join (ingest takes the same one): a second writer is refused."""
     store = Store.open(store_path)
+    _check_config(config)
+    with exclusive_lock(store.root, "store"):
+        return _join(store, label_paths, config, strict, replace, progress)
+
+
+def _check_config(config: LabelsConfig) -> None:
     if config.gap_policy not in ("split", "reject"):
         raise LtdataError(f"labels.gap_policy {config.gap_policy!r}: use split or reject")
     if config.time_unit and config.time_unit not in ("s", "frame"):
         raise LtdataError(f"labels.time_unit {config.time_unit!r}: use s or frame")
     if config.min_steps < 1:
         raise LtdataError(f"labels.min_steps {config.min_steps}: a demonstration needs at least one full step")
+    if config.max_instruction_bytes < 1:
+        raise LtdataError(f"labels.max_instruction_bytes {config.max_instruction_bytes}: must be at least 1")
+    if not np.isfinite(config.clip_tolerance_s) or config.clip_tolerance_s < 0:
+        raise LtdataError(f"labels.clip_tolerance_s {config.clip_tolerance_s}: must be a finite number >= 0")
+
+
+def _join(store: Store, label_paths: list[str | Path], config: LabelsConfig, strict: bool, replace: bool,
+          progress: Callable[[str, int], None] | None) -> RelabelReport:
     episodes = store.episodes()
     options_fp = _options_fingerprint(store, episodes, config)
     meta = {} if replace else read_meta(store)

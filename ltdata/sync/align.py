@@ -161,7 +161,7 @@ def align(
         else:
             kk = k if not robot_ok[k] else k + 1
             gap = (t_r[j[kk] + 1] - t_r[j[kk]]) / 1e6
-            dropped.append(Dropped(int(k), int(ticks[k]), Reason.ROBOT_GAP, f"robot log gap of {gap:.1f} ms around t={ticks[kk]} ns"))
+            dropped.append(Dropped(int(k), int(ticks[k]), Reason.ROBOT_GAP, f"robot log gap of {gap:.1f} ms around t={(ticks[kk] - t_r[0]) / 1e9:.3f} s"))
 
     valid = np.flatnonzero(step_ok)
     run_of, breaks = _runs(valid)

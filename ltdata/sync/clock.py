@@ -12,6 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+SLIP_SHARE = 0.35  # of a period: a frame this far off the fitted clock is suspect
+_REFITS = 6
+_WINDOW = 12  # frames on each side of a collision renumbered together
+
 
 @dataclass(frozen=True)
 class FrameClock:
@@ -23,6 +27,8 @@ class FrameClock:
     outliers: int  # frames whose receive time was far off the fit (excluded from it)
     dropped: int  # frames missing between the first and the last slot
     source: str  # "receive" or "hardware"
+    slip_at: int = 0  # first frame of the longest run of frames far off the fit on one side
+    slip_run: int = 0  # its length (0: none); a long run means a stretch numbered a slot off
 
     def summary(self) -> dict:
         return {
@@ -33,6 +39,7 @@ class FrameClock:
             "outliers": self.outliers,
             "dropped_frames": self.dropped,
             "source": self.source,
+            "slip_run": self.slip_run,
         }
 
 
@@ -42,49 +49,109 @@ def _slots_from_gaps(t: np.ndarray, period: float) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(steps)])
 
 
+def _coherence(y: np.ndarray, f0: float, df: float, n: int) -> np.ndarray:
+    """|mean of exp(2 pi i y f)| for the frequencies f0 + j df, j < n: 1 when every frame sits on one
+    phase. The phasors of the next frequency are the last ones times a fixed step (no exp per point)."""
+    z = np.exp(2j * np.pi * y * f0)
+    step = np.exp(2j * np.pi * y * df)
+    out = np.empty(n)
+    for j in range(n):
+        out[j] = abs(z.sum()) / y.size
+        z *= step
+    return out
+
+
 def _period(y: np.ndarray, nominal: float) -> float:
-    """The frame period from ever longer baselines: over k frames the number of periods is known
-    from the previous estimate, and the jitter's share of the baseline shrinks as 1/k."""
+    """The frame period: the one that puts every frame on a common phase (a periodogram of the receive
+    times), searched on ever longer prefixes of the episode, each within a peak width of the last.
+    Gaps and drops cost nothing, jitter only lowers the peak. (Medians of frame-to-frame gaps are
+    biased when late frames delay the next ones, and baselines that stopped at 64 frames left
+    10-20 us of error in 30 s episodes: enough drift to number a run of frames one slot late.)"""
     diffs = np.diff(y)
     single = diffs[(diffs > 0.5 * nominal) & (diffs < 1.5 * nominal)]
-    p = float(np.median(single)) if single.size else nominal
-    k = 8
-    while k < y.size // 2:
-        span = y[k:] - y[:-k]
-        p = float(np.median(span / np.rint(span / p)))
-        k *= 8
-    return p
+    f = 1.0 / (float(np.median(single)) if single.size else nominal)
+    lo, hi = 0.95 * f, 1.05 * f
+    n = min(y.size, 128)
+    while True:
+        width = 1.0 / max(float(y[n - 1] - y[0]), 1.0 / f)  # the peak's half width in frequency
+        df = width / 4
+        coh = _coherence(y[:n], lo, df, int((hi - lo) / df) + 2)
+        k = int(np.argmax(coh))
+        f = lo + k * df
+        if 0 < k < coh.size - 1:  # parabolic refinement
+            c0, c1, c2 = coh[k - 1], coh[k], coh[k + 1]
+            if c0 - 2 * c1 + c2 < 0:
+                f += 0.5 * (c0 - c2) / (c0 - 2 * c1 + c2) * df
+        if n == y.size:
+            return 1.0 / f
+        n = min(y.size, 4 * n)
+        lo, hi = f - width, f + width
+
+
+def _slot_on_line(y: np.ndarray, a: float, b: float) -> np.ndarray:
+    """The nearest slot of every frame on the line ``a + b * slot``, collisions resolved, from 0."""
+    slots = _resolve_collisions(y, np.rint((y - a) / b).astype(np.int64), a, b)
+    return slots - slots[0]
 
 
 def _slots_from_phase(y: np.ndarray, nominal: float) -> np.ndarray:
-    """Slots for jittery receive times: the phase of every frame against the fitted period.
+    """Slots for jittery receive times: the phase of every frame against the estimated period.
 
     Counting gaps accumulates errors (a 50 ms gap is one late frame or one drop); the phase of
     every frame against the right period does not, since jitter is far below half a period.
     """
     p0 = _period(y, nominal)
     phase = np.angle(np.exp(2j * np.pi * y / p0).mean()) / (2 * np.pi) * p0
-    slots = _resolve_collisions(y, np.rint((y - phase) / p0).astype(np.int64), phase, p0)
-    return slots - slots[0]
+    return _slot_on_line(y, phase, p0)
 
 
-def _resolve_collisions(y: np.ndarray, slots: np.ndarray, phase: float, period: float) -> np.ndarray:
-    """Two frames on one slot: one of them jittered past half a period. Move the one that sits
-    farther from the slot to its free neighbour slot (a late first frame back, an early second
-    frame forward). Never cascade: later frames keep their own slots."""
+def _resolve_collisions(y: np.ndarray, slots: np.ndarray, a: float, b: float) -> np.ndarray:
+    """Frames that share a slot: one of them jittered past half a period (and, since frames arrive in
+    order, a late frame makes the next one look late too). Around each collision the frames get the
+    strictly increasing slots, each within two of its nearest, with the least squared distance to
+    the line: the most likely numbering for Gaussian jitter. Elsewhere the nearest slot already is."""
     slots = slots.copy()
-    for i in np.flatnonzero(np.diff(slots) <= 0) + 1:
-        if slots[i] > slots[i - 1]:
-            continue  # fixed by an earlier move
-        res_prev = y[i - 1] - (phase + period * slots[i - 1])
-        res_cur = y[i] - (phase + period * slots[i])
-        prev_free = i < 2 or slots[i - 2] < slots[i - 1] - 1
-        if abs(res_prev) > abs(res_cur) and prev_free:
-            slots[i - 1] -= 1
-        else:
-            slots[i] = slots[i - 1] + 1
+    bad = np.flatnonzero(np.diff(slots) <= 0)
+    if not bad.size:
+        return slots
+    # windows of frames around the collisions, merged where they touch
+    lo, hi = np.maximum(bad - _WINDOW, 0), np.minimum(bad + 1 + _WINDOW, slots.size - 1)
+    start = lo[0]
+    for k in range(bad.size):
+        if k + 1 < bad.size and lo[k + 1] <= hi[k] + 1:
+            continue
+        end = int(hi[k])
+        left = int(slots[start - 1]) if start > 0 else None
+        right = int(slots[end + 1]) if end + 1 < slots.size else None
+        slots[start:end + 1] = _best_numbering(y[start:end + 1], slots[start:end + 1], a, b, left, right)
+        if k + 1 < bad.size:
+            start = lo[k + 1]
     order = np.arange(slots.size)
-    return np.maximum.accumulate(slots - order) + order  # strictly increasing
+    return np.maximum.accumulate(slots - order) + order  # strictly increasing, whatever happened
+
+
+def _best_numbering(y: np.ndarray, nearest: np.ndarray, a: float, b: float, left: int | None, right: int | None) -> np.ndarray:
+    """Dynamic programme over candidate slots nearest-2..nearest+2 (strictly increasing, above `left`
+    and below `right`), minimizing the squared residuals; the nearest slots where nothing fits."""
+    cand = nearest[:, None] + np.arange(-2, 3)[None, :]
+    cost = ((y[:, None] - (a + b * cand)) / b) ** 2
+    if left is not None:
+        cost[0, cand[0] <= left] = np.inf
+    if right is not None:
+        cost[-1, cand[-1] >= right] = np.inf
+    total = cost[0].copy()
+    back = np.zeros(cand.shape, np.int64)
+    for i in range(1, y.size):
+        step = np.where(cand[i - 1][:, None] < cand[i][None, :], total[:, None], np.inf)
+        back[i] = np.argmin(step, axis=0)
+        total = step[back[i], np.arange(cand.shape[1])] + cost[i]
+    if not np.isfinite(total.min()):
+        return nearest
+    pick = np.empty(y.size, np.int64)
+    pick[-1] = int(np.argmin(total))
+    for i in range(y.size - 1, 0, -1):
+        pick[i - 1] = back[i, pick[i]]
+    return cand[np.arange(y.size), pick]
 
 
 def _robust_line(x: np.ndarray, y: np.ndarray, iterations: int = 4) -> tuple[float, float, np.ndarray]:
@@ -124,17 +191,20 @@ def fit_frame_clock(receive_ns: np.ndarray, nominal_hz: float, hardware_ns: np.n
         source = "hardware"
         period_ns = b * period
     else:
+        # Slots and line fitted in turn: the whole-episode line numbers the frames its period
+        # estimate could not, until the numbering no longer changes.
         slots = _slots_from_phase(y, 1e9 / nominal_hz)
-        a, b, keep = _robust_line(slots.astype(np.float64), y)
-        # Re-slot on the fitted clock (robust to one late frame followed by an early one).
-        refit = np.rint((y - a) / b).astype(np.int64)
-        if np.all(np.diff(refit) > 0):
-            slots = refit - refit[0]
+        for _ in range(_REFITS):
             a, b, keep = _robust_line(slots.astype(np.float64), y)
+            again = _slot_on_line(y, a, b)
+            if np.array_equal(again, slots):
+                break
+            slots = again
         fitted = a + b * slots
         source = "receive"
         period_ns = b
     res = y - fitted
+    slip_at, slip_run = _longest_slip(res, period_ns) if source == "receive" else (0, 0)
     clock = r0 + np.rint(fitted).astype(np.int64)
     return FrameClock(
         slots=slots.astype(np.int64),
@@ -145,4 +215,20 @@ def fit_frame_clock(receive_ns: np.ndarray, nominal_hz: float, hardware_ns: np.n
         outliers=int((~keep).sum()),
         dropped=int(slots[-1] + 1 - slots.size),
         source=source,
+        slip_at=slip_at,
+        slip_run=slip_run,
     )
+
+
+def _longest_slip(res: np.ndarray, period: float) -> tuple[int, int]:
+    """(first frame, length) of the longest run of consecutive frames that sit more than
+    `SLIP_SHARE` of a period off the fitted clock on the same side. Numbered one slot off, frames sit
+    about half a period off; jitter alone rarely puts several in a row there (5 ms Gaussian jitter at
+    30 Hz: one 4-frame run in ~10^8 frames)."""
+    side = np.where(res > SLIP_SHARE * period, 1, np.where(res < -SLIP_SHARE * period, -1, 0))
+    change = np.flatnonzero(np.diff(side) != 0) + 1
+    starts = np.concatenate([[0], change])
+    lengths = np.diff(np.concatenate([starts, [side.size]]))
+    lengths[side[starts] == 0] = 0
+    k = int(np.argmax(lengths))
+    return int(starts[k]), int(lengths[k])

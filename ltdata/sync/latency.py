@@ -1,15 +1,28 @@
-"""Camera latency from the data: effector speed vs. image motion energy, cross-correlated.
+"""Camera latency from the data: image motion energy against what the robot log says moved, lagged.
 
-Motion energy is the share of pixels of a small grey image whose frame-to-frame difference exceeds
-a few grey levels (plain mean differences drown in compression noise). A difference is placed at
-the midpoint of its two frames' (fitted) receive times and skipped when it spans a dropped frame.
-A frame received at r shows the scene at r - latency, so energy(m) correlates best with
-speed(m - latency). What is correlated is how both change (their smoothed time derivatives), not
-their levels: how much image motion a given speed makes varies with where the arm is in view and
-with blocks that slide on after a push, and level correlation lets the loudest stretches pull the
-lag (up to ~20 ms off on simulated play), while starts and stops line up whatever the gain.
-Confidence comes from the spread of the lag over separate blocks of the episode (its standard
-error), since peak height or prominence does not predict the error.
+Image side: motion energy, the share of pixels of a small grey image whose frame-to-frame
+difference exceeds a few grey levels (plain mean differences drown in compression noise), placed at
+the midpoint of its two frames' fitted clock times and skipped when it spans a dropped frame. A
+frame received at r shows the scene at r - latency.
+
+Robot side: the measured effector position (never its raw difference: 0.2 mm of sensor noise per
+100 Hz row makes the differentiated speed mostly noise), resampled, smoothed as a position and
+only then differentiated. Two signals predict how much of a top-down view changes: the effector's
+speed (the tool and what it pushes) and the rate at which the segment from the robot base to the
+effector sweeps area, |p x v| (the arm's links, which dominate the picture; positions are in the
+robot base frame). Each is averaged over one frame period, as an energy sample spans one frame
+interval. Fitting energy(m) ~ c0 + c1 speed(m - L) + c2 sweep(m - L) by least squares absorbs how
+large the arm and tool appear; the latency is the lag L of the best fit (largest R^2), searched in
+5 ms steps, then 0.5 ms, then refined parabolically. (Correlating speed alone lets the unmodelled
+share of the picture, e.g. the links moving more in one direction than another, pull the lag by
+5-20 ms within the seconds-long moves; with the sweep term the fit explains ~98 % of the energy.)
+
+Confidence: a delete-one-block jackknife over `blocks` stretches of the episode gives the standard
+error of the lag. Each replicate searches the whole lag range, so a peak that moves when one block
+is left out (an ambiguous one) shows as a large error. All fits come from per-block sums computed in
+one pass (a replicate's sums are the total minus its block's). A floor (`stderr_floor_s`, in
+quadrature) covers what every block shares. Confident: standard error at most `max_stderr_s`, the
+fit explains at least `min_r2` of the energy, and at least 3 blocks where something moves.
 """
 
 from __future__ import annotations
@@ -22,6 +35,11 @@ import numpy as np
 from ..config import LatencyEstimationConfig
 from ..sources.video import iter_grey
 
+_GRID_NS = 5_000_000  # robot signals are resampled every 5 ms
+_COARSE_NS, _FINE_NS, _FINE_SPAN_NS = 5_000_000, 500_000, 10_000_000
+_MIN_SAMPLES = 40
+_LOUD = 0.25  # a block whose energy varies less than this share of the mean block variance hardly moves
+
 
 @dataclass
 class MotionEnergy:
@@ -32,20 +50,23 @@ class MotionEnergy:
 @dataclass
 class LatencyEstimate:
     latency_s: float
-    spread_s: float  # robust spread of per-block lags (inf when too few informative blocks)
-    stderr_s: float  # spread / sqrt(blocks used): the uncertainty of the whole-episode lag
+    stderr_s: float  # inf when it cannot be stated
     confident: bool
-    blocks_used: int
-    lags_s: np.ndarray  # the coarse correlation curve, for the QA picture
-    corr: np.ndarray
+    blocks_used: int  # informative blocks (where something moves)
+    r2: float  # how much of the motion energy the lagged robot signals explain
+    why: str  # what made it (not) confident, in words
+    lags_s: np.ndarray  # the coarse fit curve, for the QA picture
+    fit: np.ndarray
 
     def summary(self) -> dict:
+        finite = np.isfinite(self.latency_s)
         return {
-            "latency_s": self.latency_s,
-            "spread_s": None if not np.isfinite(self.spread_s) else self.spread_s,
-            "stderr_s": None if not np.isfinite(self.stderr_s) else self.stderr_s,
+            "latency_s": float(self.latency_s) if finite else None,
+            "stderr_s": float(self.stderr_s) if np.isfinite(self.stderr_s) else None,
             "confident": self.confident,
             "blocks_used": self.blocks_used,
+            "r2": round(float(self.r2), 4) if np.isfinite(self.r2) else None,
+            "why": self.why,
         }
 
 
@@ -67,57 +88,97 @@ def motion_energy(video: Path, pts: np.ndarray, clock_ns: np.ndarray, slots: np.
     return MotionEnergy(np.asarray(times, np.int64), np.asarray(energy, np.float64))
 
 
-def box_width(t_ns: np.ndarray, seconds: float) -> int:
-    """Samples of a centred box about `seconds` long: odd, since an even box shifts the signal by half a sample."""
-    return max(1, int(round(seconds / (np.median(np.diff(t_ns)) / 1e9)))) | 1
-
-
-def effector_speed(t_ns: np.ndarray, xy: np.ndarray, smooth_s: float) -> tuple[np.ndarray, np.ndarray]:
-    dt = np.diff(t_ns).astype(np.float64) / 1e9
-    speed = np.linalg.norm(np.diff(xy, axis=0), axis=1) / dt
-    mid = t_ns[:-1] + np.diff(t_ns) // 2
-    return mid, smooth(speed, box_width(t_ns, smooth_s))
-
-
-def _corr_curve(m_t: np.ndarray, energy: np.ndarray, s_t: np.ndarray, speed: np.ndarray, lags_ns: np.ndarray) -> np.ndarray:
-    shifted = np.interp((m_t[None, :] - lags_ns[:, None]).ravel(), s_t, speed).reshape(lags_ns.size, m_t.size)
-    a = shifted - shifted.mean(axis=1, keepdims=True)
-    b = energy - energy.mean()
-    denom = np.sqrt((a * a).sum(axis=1) * (b * b).sum())
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(denom > 0, (a @ b) / denom, 0.0)
-
-
-def _best_lag(m_t, energy, s_t, speed, lo_ns: int, hi_ns: int) -> tuple[float, np.ndarray, np.ndarray]:
-    """Coarse-to-fine search for the lag of maximum correlation (ns, with sub-step refinement)."""
-    coarse = np.arange(lo_ns, hi_ns + 1, 5_000_000, dtype=np.int64)
-    curve = _corr_curve(m_t, energy, s_t, speed, coarse)
-    best = int(coarse[int(np.argmax(curve))])
-    fine = np.arange(max(lo_ns, best - 6_000_000), min(hi_ns, best + 6_000_000) + 1, 500_000, dtype=np.int64)
-    fcurve = _corr_curve(m_t, energy, s_t, speed, fine)
-    k = int(np.argmax(fcurve))
-    lag = float(fine[k])
-    if 0 < k < fine.size - 1:  # parabolic refinement
-        y0, y1, y2 = fcurve[k - 1], fcurve[k], fcurve[k + 1]
-        denom = y0 - 2 * y1 + y2
-        if denom < 0:
-            lag += 0.5 * (y0 - y2) / denom * 500_000
-    return lag, coarse, curve
-
-
 def smooth(x: np.ndarray, width: int) -> np.ndarray:
-    """Centred box filter (`width` must be odd, or the result shifts by half a sample)."""
-    return np.convolve(x, np.ones(width) / width, mode="same") if width > 1 and x.size > width else x
+    """Centred box of `width` samples (made odd: an even box shifts by half a sample), edges held."""
+    width = max(1, int(width)) | 1
+    if width == 1 or x.size <= width:
+        return x
+    half = width // 2
+    padded = np.concatenate([np.full(half, x[0]), x, np.full(half, x[-1])])
+    return np.convolve(padded, np.ones(width) / width, mode="valid")
 
 
-def _no_estimate() -> LatencyEstimate:
+def robot_signals(t_ns: np.ndarray, effector: np.ndarray, frame_period_s: float,
+                  cfg: LatencyEstimationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(grid times, (6, n) signals) from measured effector positions on a 5 ms grid: speed, speed
+    times x and y (from the episode's mean), sweep rate |p x v|, |vx| and |vy|; each averaged over a frame."""
+    grid = np.arange(int(t_ns[0]), int(t_ns[-1]), _GRID_NS, dtype=np.int64)
+    per_s = 1e9 / _GRID_NS
+    pos = np.stack([smooth(np.interp(grid, t_ns, effector[:, k]), round(cfg.position_smooth_s * per_s)) for k in range(2)], 1)
+    vel = np.gradient(pos, axis=0) * per_s
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    centred = pos - pos.mean(axis=0)
+    sweep = np.abs(pos[:, 0] * vel[:, 1] - pos[:, 1] * vel[:, 0])
+    signals = [speed, speed * centred[:, 0], speed * centred[:, 1], sweep, np.abs(vel[:, 0]), np.abs(vel[:, 1])]
+    frame = round(frame_period_s * per_s)
+    return grid, np.stack([smooth(x, frame) for x in signals])
+
+
+def _lagged(grid: np.ndarray, signals: np.ndarray, at_ns: np.ndarray) -> np.ndarray:
+    """The robot signals at times `at_ns` (any shape), linearly interpolated on their uniform grid."""
+    x = np.clip((at_ns - grid[0]) / _GRID_NS, 0, grid.size - 1.000001)
+    i = x.astype(np.int64)
+    w = x - i
+    return signals[:, i] * (1 - w) + signals[:, i + 1] * w
+
+
+@dataclass
+class _Sums:
+    """Per lag and block what a least-squares fit of energy on [1, signals] needs. Any set of blocks
+    is fitted from its summed sums: the whole episode, or all blocks but one (the jackknife), from
+    one pass over the data."""
+
+    gram: np.ndarray  # (lags, blocks, k + 1, k + 1): sums of x_i x_j, x_0 = 1
+    cross: np.ndarray  # (lags, blocks, k + 1): sums of x_i e
+    ee: np.ndarray  # (blocks,): sums of e^2
+
+    @classmethod
+    def of(cls, m_t: np.ndarray, energy: np.ndarray, grid: np.ndarray, signals: np.ndarray, lags_ns: np.ndarray,
+           starts: np.ndarray) -> _Sums:
+        x = _lagged(grid, signals, m_t[None, :] - lags_ns[:, None])
+        x = np.concatenate([np.ones((1,) + x.shape[1:]), x])  # (k + 1, lags, m)
+        k = x.shape[0]
+        gram = np.empty((lags_ns.size, starts.size, k, k))
+        for i in range(k):
+            for j in range(i, k):
+                gram[:, :, i, j] = gram[:, :, j, i] = np.add.reduceat(x[i] * x[j], starts, axis=1)
+        cross = np.moveaxis(np.add.reduceat(x * energy, starts, axis=2), 0, -1)
+        return cls(gram, cross, np.add.reduceat(energy * energy, starts))
+
+    def r2(self, leave_out: int | None = None) -> np.ndarray:
+        """R^2 per lag over all blocks, or over all but block `leave_out`."""
+        gram, cross, ee = self.gram.sum(axis=1), self.cross.sum(axis=1), self.ee.sum()
+        if leave_out is not None:
+            gram, cross, ee = gram - self.gram[:, leave_out], cross - self.cross[:, leave_out], ee - self.ee[leave_out]
+        ridge = 1e-9 * np.trace(gram, axis1=1, axis2=2)[:, None, None] * np.eye(gram.shape[-1])
+        coef = np.linalg.solve(gram + ridge, cross[..., None])[..., 0]
+        n, mean_part = gram[:, 0, 0], cross[:, 0] ** 2 / np.maximum(gram[:, 0, 0], 1)
+        total = ee - mean_part
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where((total > 0) & (n > 0), (np.einsum("li,li->l", coef, cross) - mean_part) / total, 0.0)
+
+
+def _peak(lags_ns: np.ndarray, curve: np.ndarray) -> float:
+    """The lag of the curve's maximum, refined parabolically between its neighbours."""
+    k = int(np.argmax(curve))
+    lag = float(lags_ns[k])
+    if 0 < k < lags_ns.size - 1:
+        y0, y1, y2 = curve[k - 1], curve[k], curve[k + 1]
+        if y0 - 2 * y1 + y2 < 0:
+            lag += 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2) * float(lags_ns[k + 1] - lags_ns[k])
+    return lag
+
+
+def _lags(coarse: np.ndarray, coarse_r2: np.ndarray, fine: np.ndarray, fine_r2: np.ndarray) -> np.ndarray:
+    """Best lag of each fit: refined on the fine grid when its coarse peak lies inside it, else the coarse peak."""
+    best = coarse[np.argmax(coarse_r2, axis=-1)]
+    inside = (best >= fine[0]) & (best <= fine[-1])
+    return np.where(inside, [_peak(fine, row) for row in fine_r2], [_peak(coarse, row) for row in coarse_r2])
+
+
+def _no_estimate(why: str) -> LatencyEstimate:
     empty = np.zeros(0)
-    return LatencyEstimate(float("nan"), float("inf"), float("inf"), False, 0, empty, empty)
-
-
-def rate_of_change(t_ns: np.ndarray, x: np.ndarray, smooth_s: float) -> np.ndarray:
-    """d/dt of `x` after a centred box of about `smooth_s`."""
-    return np.gradient(smooth(x, box_width(t_ns, smooth_s)), t_ns / 1e9)
+    return LatencyEstimate(float("nan"), float("inf"), False, 0, float("nan"), why, empty, empty)
 
 
 def estimate_latency(
@@ -127,33 +188,44 @@ def estimate_latency(
     frame_period_s: float,
     cfg: LatencyEstimationConfig,
 ) -> LatencyEstimate:
-    s_t, speed = effector_speed(robot_t_ns, effector, frame_period_s)
-    m_t = motion.time_ns
-    if m_t.size < 20 or s_t.size < 20:
-        return _no_estimate()
-    speed = rate_of_change(s_t, speed, cfg.change_smooth_s)
-    energy = rate_of_change(m_t, smooth(motion.energy, 3), cfg.change_smooth_s)
     lo, hi = int(cfg.min_s * 1e9), int(cfg.max_s * 1e9)
-    inside = (m_t - hi >= s_t[0]) & (m_t - lo <= s_t[-1])
+    if robot_t_ns.size < 2:
+        return _no_estimate("robot log too short")
+    grid, signals = robot_signals(robot_t_ns, effector, frame_period_s, cfg)
+    m_t = motion.time_ns
+    energy = smooth(motion.energy, 3)
+    inside = (m_t - hi >= grid[0]) & (m_t - lo <= grid[-1])  # the lagged robot signals must exist
     m_t, energy = m_t[inside], energy[inside]
-    if m_t.size < 20 or np.std(energy) == 0 or np.std(speed) == 0:
-        return _no_estimate()
-    lag, coarse, curve = _best_lag(m_t, energy, s_t, speed, lo, hi)
+    if m_t.size < _MIN_SAMPLES or grid.size < _MIN_SAMPLES:
+        return _no_estimate(f"only {m_t.size} frame pairs overlap the robot log")
+    if np.std(energy) == 0 or not np.all(np.std(signals, axis=1) > 0):
+        return _no_estimate("nothing moves")
+    starts = np.array([ix[0] for ix in np.array_split(np.arange(m_t.size), cfg.blocks)])
+    coarse = np.arange(lo, hi + 1, _COARSE_NS, dtype=np.int64)
+    csums = _Sums.of(m_t, energy, grid, signals, coarse, starts)
+    coarse_curve = csums.r2()
+    best = int(coarse[int(np.argmax(coarse_curve))])
+    fine = np.arange(max(lo, best - _FINE_SPAN_NS), min(hi, best + _FINE_SPAN_NS) + 1, _FINE_NS, dtype=np.int64)
+    fsums = _Sums.of(m_t, energy, grid, signals, fine, starts)
+    fine_curve = fsums.r2()
+    lag, r2 = _peak(fine, fine_curve), float(fine_curve.max())
 
-    # Confidence: lag per block; blocks where the arm barely moves say nothing and are skipped.
-    block_lags = []
-    speed_at = np.interp(m_t, s_t, speed)
-    moving = np.std(speed) * 0.25
-    for idx in np.array_split(np.arange(m_t.size), max(1, cfg.blocks)):
-        if idx.size < 20 or np.std(speed_at[idx]) < moving or np.std(energy[idx]) == 0:
-            continue
-        b_lag, _, _ = _best_lag(m_t[idx], energy[idx], s_t, speed, lo, hi)
-        block_lags.append(b_lag)
-    if len(block_lags) >= 3:
-        dev = np.abs(np.asarray(block_lags) - lag)
-        spread = float(1.4826 * np.median(dev)) / 1e9
+    # Delete-one-block jackknife, each replicate searched over the whole range (a peak that moves
+    # when one block is left out is an ambiguous one, and its spread says so).
+    k = starts.size
+    jack = _lags(coarse, np.stack([csums.r2(b) for b in range(k)]), fine, np.stack([fsums.r2(b) for b in range(k)]))
+    se_jack = float(np.sqrt((k - 1) / k * np.sum((jack - jack.mean()) ** 2))) / 1e9
+    stderr = float(np.hypot(se_jack, cfg.stderr_floor_s))
+    counts = np.diff(np.append(starts, m_t.size))
+    block_mean = np.add.reduceat(energy, starts) / counts
+    energy_var = csums.ee / counts - block_mean ** 2  # the energy does not depend on the lag
+    informative = int(np.count_nonzero(energy_var >= _LOUD * energy_var.mean()))
+    if informative < 3:
+        why, confident = f"{informative} informative blocks (need 3)", False
+    elif r2 < cfg.min_r2:
+        why, confident = f"the lagged robot motion explains only {r2:.0%} of the image motion", False
+    elif stderr > cfg.max_stderr_s:
+        why, confident = f"standard error {stderr * 1e3:.1f} ms is over {cfg.max_stderr_s * 1e3:.1f} ms", False
     else:
-        spread = float("inf")
-    stderr = spread / np.sqrt(max(len(block_lags), 1))
-    confident = bool(stderr <= cfg.max_stderr_s)
-    return LatencyEstimate(lag / 1e9, spread, stderr, confident, len(block_lags), coarse / 1e9, curve)
+        why, confident = f"standard error {stderr * 1e3:.1f} ms over {k} blocks, R^2 {r2:.2f}", True
+    return LatencyEstimate(lag / 1e9, stderr, confident, informative, r2, why, coarse / 1e9, coarse_curve)

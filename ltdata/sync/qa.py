@@ -1,7 +1,9 @@
-"""Sync QA pictures: where frames sat relative to their ticks, and the latency correlation."""
+"""Sync QA pictures: where frames sat relative to their ticks, which camera latency was used and why,
+and (with `auto`) the latency fit curve."""
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -10,14 +12,22 @@ import numpy as np
 from .align import Aligned
 
 
+def latency_caption(camera: str, choice: Any) -> str:
+    """One line per camera: the latency used, how it was chosen, and why."""
+    stderr = f" +- {choice.stderr_s * 1e3:.1f} ms" if choice.stderr_s else ""
+    return f"{camera}: {choice.latency_s * 1e3:.1f} ms{stderr} ({choice.method}): {choice.why}"
+
+
 def sync_qa_png(path: Path, episode_id: str, aligned: Aligned, latencies: dict[str, Any], curves: dict[str, Any] | None,
                 frame_period_ms: float) -> None:
-    from matplotlib.figure import Figure  # no pyplot: never touches the caller's backend (notebooks)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
 
     cams = list(aligned.offset_ns)
-    with_curve = bool(curves) and any(curves.get(c, {}).get("lags_s") for c in cams)
-    fig = Figure(figsize=(10 if with_curve else 5.5, 3.4))
-    axes = fig.subplots(1, 2 if with_curve else 1, squeeze=False)
+    with_curve = bool(curves) and any((curves.get(c) or {}).get("lags_s") for c in cams)
+    fig, axes = plt.subplots(1, 2 if with_curve else 1, figsize=(10 if with_curve else 5.5, 3.9), squeeze=False)
     ax = axes[0, 0]
     all_ms = np.concatenate([aligned.offset_ns[c] for c in cams]) / 1e6 if cams else np.zeros(1)
     bins = np.linspace(min(0.0, all_ms.min()), max(frame_period_ms, all_ms.max()), 41)
@@ -34,16 +44,18 @@ def sync_qa_png(path: Path, episode_id: str, aligned: Aligned, latencies: dict[s
     if with_curve:
         ax = axes[0, 1]
         for cam in cams:
-            curve = curves.get(cam) or {}
+            curve = (curves or {}).get(cam) or {}
             if not curve.get("lags_s"):
                 continue
-            lags = np.asarray(curve["lags_s"]) * 1e3
-            ax.plot(lags, curve["corr"], label=cam)
-            lat = latencies[cam]
-            ax.axvline(lat.latency_s * 1e3, ls="--", color="k")
-            ax.text(lat.latency_s * 1e3, ax.get_ylim()[1] * 0.95, f" {lat.latency_s * 1e3:.1f} ms ({lat.method})", fontsize=8)
-        ax.set_xlabel("lag (ms)")
-        ax.set_ylabel("corr(speed, motion energy)")
+            ax.plot(np.asarray(curve["lags_s"]) * 1e3, curve["fit"], label=cam)
+            if curve.get("estimate_s") is not None:
+                ax.axvline(curve["estimate_s"] * 1e3, ls=":", color="grey")
+            ax.axvline(latencies[cam].latency_s * 1e3, ls="--", color="k")
+        ax.set_xlabel("lag (ms); dashed: used, dotted: own estimate")
+        ax.set_ylabel("R^2 of the lagged robot motion")
         ax.set_title("camera latency")
-    fig.tight_layout()
+    caption = "\n".join(textwrap.fill(latency_caption(cam, latencies[cam]), 150) for cam in cams if cam in latencies)
+    fig.text(0.01, 0.01, "latency used: " + caption, fontsize=6.5, va="bottom", wrap=True)
+    fig.tight_layout(rect=(0, 0.05 + 0.03 * caption.count("\n"), 1, 1))
     fig.savefig(path, dpi=80, metadata={"Software": None})
+    plt.close(fig)
