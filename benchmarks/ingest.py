@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,7 +64,7 @@ def _cached(raw: Path, make) -> Path:
 
 
 def realstyle(workdir: Path, quick: bool) -> Corpus:
-    n, dur, n_sh, dur_sh = (3, 15.0, 3, 15.0) if quick else (20, 60.0, 10, 30.0)
+    n, dur, n_sh, dur_sh = (2, 30.0, 2, 30.0) if quick else (20, 60.0, 10, 30.0)
 
     def make(raw: Path) -> None:
         write_corpus(raw, n, seed=2025, latency_range=(0.0, 0.3), prefix="rs", duration_s=dur)
@@ -70,11 +72,12 @@ def realstyle(workdir: Path, quick: bool) -> Corpus:
                      duration_s=dur_sh)
 
     raw = _cached(workdir / f"realstyle_{n}x{dur:g}s_{n_sh}x{dur_sh:g}s", make)
-    return Corpus("realstyle", raw, apply_overrides(load_pipeline("language_table_real"), PIPELINE_OVERRIDES), "cam0", "rs", "sh")
+    pipeline = apply_overrides(load_pipeline("language_table_real"), PIPELINE_OVERRIDES)
+    return Corpus("realstyle", raw, pipeline, "cam0", "rs", "sh")
 
 
 def synthetic(workdir: Path, quick: bool) -> Corpus:
-    n, dur = (3, 15.0) if quick else (20, 60.0)
+    n, dur = (3, 30.0) if quick else (20, 60.0)
 
     def make(raw: Path) -> None:
         generate_corpus(raw, n, seed=2024, latency_range=(0.0, 0.3), duration_s=dur, width=640, height=360,
@@ -98,28 +101,34 @@ def read_all(videos: list[Path], decode: bool) -> int:
 
 
 def timings(c: Corpus, workdir: Path, rounds: int) -> tuple[dict[str, float], Store]:
+    """Seconds of each side, interleaved rounds (demux, plain, decode, auto): the fastest round of
+    each (the least disturbed on a shared machine) as wall time, and its CPU time (all threads)."""
     videos = sorted(c.raw.glob(f"*/{c.camera}.mp4"))
     auto = apply_overrides(c.pipeline, {"camera.latency": "auto"})
-    t: dict[str, float] = {}
     out = workdir / f"stores_{c.raw.name}"
     read_all(videos[:1], decode=False), read_all(videos[:1], decode=True)  # page cache and imports warm for both
     ingest(c.raw, out / "warm", c.pipeline, qa_plots=False)
-    rounds_t: dict[str, list[float]] = {"demux": [], "plain": []}
-    for _ in range(rounds):  # interleaved, medians: the machine is shared and noisy
-        with timed(t, "demux"):
-            read_all(videos, decode=False)
-        rounds_t["demux"].append(t["demux"])
-        shutil.rmtree(out / "plain", ignore_errors=True)
-        with timed(t, "plain"):
-            ingest(c.raw, out / "plain", c.pipeline, qa_plots=False)
-        rounds_t["plain"].append(t["plain"])
-    t["demux"], t["plain"] = (float(np.median(v)) for v in rounds_t.values())
-    with timed(t, "decode"):
-        read_all(videos, decode=True)
-    shutil.rmtree(out / "auto", ignore_errors=True)
-    with timed(t, "auto"):
-        ingest(c.raw, out / "auto", auto, qa_plots=False)
-    return t, Store.open(out / "auto")
+    runs = {
+        "demux": lambda: read_all(videos, decode=False),
+        "plain": lambda: ingest(c.raw, out / "plain", c.pipeline, qa_plots=False),
+        "decode": lambda: read_all(videos, decode=True),
+        "auto": lambda: ingest(c.raw, out / "auto", auto, qa_plots=False),
+    }
+    wall: dict[str, list[float]] = {k: [] for k in runs}
+    cpu: dict[str, list[float]] = {k: [] for k in runs}
+    for _ in range(rounds):
+        for name, run in runs.items():
+            shutil.rmtree(out / name, ignore_errors=True)  # a fresh store: nothing resumed, nothing cached
+            t: dict[str, float] = {}
+            c0 = time.process_time()
+            with timed(t, name):
+                run()
+            wall[name].append(t[name])
+            cpu[name].append(time.process_time() - c0)
+    best = {name: int(np.argmin(v)) for name, v in wall.items()}
+    result = {name: wall[name][i] for name, i in best.items()}
+    result.update({f"cpu_{name}": cpu[name][i] for name, i in best.items()})
+    return result, Store.open(out / "auto")
 
 
 def _truth(raw: Path, eid: str) -> dict[str, np.ndarray]:
@@ -163,13 +172,26 @@ def latency_rows(store: Store, c: Corpus) -> list[dict]:
         truth = float(_truth(c.raw, eid)["latency_s"])
         own = json.loads((store.root / LATENCY_DIR / f"{eid}.json").read_text())["cameras"][c.camera]
         rows.append({"episode": eid, "robot": r["robot_id"], "truth_ms": truth * 1e3, "used_ms": r["latency_s"] * 1e3,
-                     "method": r["latency_method"], "own_ms": None if own["latency_s"] is None else own["latency_s"] * 1e3,
-                     "stderr_ms": None if own["stderr_s"] is None else own["stderr_s"] * 1e3, "confident": own["confident"],
-                     "err_ms": (r["latency_s"] - truth) * 1e3})
+                     "method": r["latency_method"], "own_ms": _ms(own["latency_s"]), "stderr_ms": _ms(own["stderr_s"]),
+                     "confident": own["confident"], "err_ms": (r["latency_s"] - truth) * 1e3})
     return rows
 
 
-def figures(c: Corpus, t: dict[str, float], store: Store) -> tuple[dict, list[dict]]:
+def _ms(seconds: float | None) -> float | None:
+    return None if seconds is None else seconds * 1e3
+
+
+def truth_given(c: Corpus, workdir: Path, eids: list[str]) -> Store:
+    """The same episodes ingested with each one's true latency in its manifest: the frame choice the
+    capture jitter alone allows (the reference for the estimated latencies)."""
+    truth = {eid: float(_truth(c.raw, eid)["latency_s"]) * 1e3 for eid in eids}
+    raw = mirror(c.raw, eids, workdir / f"truth_given_{c.raw.name}", latency_ms=truth)
+    shutil.rmtree(workdir / f"store_truth_{c.raw.name}", ignore_errors=True)
+    ingest(raw, workdir / f"store_truth_{c.raw.name}", c.pipeline, qa_plots=False)
+    return Store.open(workdir / f"store_truth_{c.raw.name}")
+
+
+def figures(c: Corpus, t: dict[str, float], store: Store, workdir: Path) -> tuple[dict, list[dict]]:
     rows = latency_rows(store, c)
     main = [r for r in rows if r["episode"].startswith(c.main)]
     conf = [r for r in main if r["confident"]]
@@ -182,30 +204,38 @@ def figures(c: Corpus, t: dict[str, float], store: Store) -> tuple[dict, list[di
         "max_err_ms": float(np.max(errs)), "max_err_over_stderr": float(max(ratios, default=np.nan)),
         "frame_match_confident": frame_match(store, c, [r["episode"] for r in conf]),
         "frame_match_all": frame_match(store, c, [r["episode"] for r in rows]),
+        "frame_match_truth_latency": frame_match(truth_given(c, workdir, [r["episode"] for r in conf]), c,
+                                                 [r["episode"] for r in conf]),
         "slot_errors": sum(slot_errors(store, c, r["episode"]) for r in rows),
         "episodes_per_s_plain": len(rows) / t["plain"],
+        "cpu_ratio_vs_demux": t["cpu_plain"] / t["cpu_demux"],
+        "cpu_ratio_auto_vs_decode": t["cpu_auto"] / t["cpu_decode"],
     }
     if c.shared:
-        pool = [(r["own_ms"] / 1e3, r["stderr_ms"] / 1e3) for r in rows if r["episode"].startswith(c.shared) and r["confident"]]
+        shared = [r for r in rows if r["episode"].startswith(c.shared) and r["confident"]]
+        pool = [(r["own_ms"] / 1e3, r["stderr_ms"] / 1e3) for r in shared]
         f["aggregate_err_ms"] = abs(aggregate_latency(pool)[0] - SHARED_LATENCY_S) * 1e3 if pool else float("nan")
     return f, rows
 
 
-def replicate(raw: Path, eids: list[str], times: int, out: Path) -> Path:
-    """`times` copies of some episodes under new ids (media symlinked) for the memory check."""
+def mirror(raw: Path, eids: list[str], out: Path, times: int = 1, latency_ms: dict[str, float] | None = None) -> Path:
+    """`times` copies of some episodes under new ids (media hard-linked: inside the episode folder, as
+    ingest requires), optionally with the camera latency given in the manifest."""
     if out.exists():
         return out
     for k in range(times):
         for eid in eids:
-            dst = out / f"{eid}_r{k}"
+            dst = out / (f"{eid}_r{k}" if times > 1 else eid)
             dst.mkdir(parents=True)
             for f in (raw / eid).iterdir():
-                if f.name == "manifest.json":
-                    m = json.loads(f.read_text())
-                    m["episode_id"] = dst.name
-                    (dst / f.name).write_text(json.dumps(m))
-                else:
-                    (dst / f.name).symlink_to(f.resolve())
+                if f.name != "manifest.json":
+                    os.link(f, dst / f.name)
+            m = json.loads((raw / eid / "manifest.json").read_text())
+            m["episode_id"] = dst.name
+            if latency_ms is not None:
+                for cam in m["cameras"]:
+                    cam["latency_ms"] = latency_ms[eid]
+            (dst / "manifest.json").write_text(json.dumps(m))
     return out
 
 
@@ -217,7 +247,8 @@ def rss_child(raw: Path, out: Path, overrides: dict) -> float:
         "from ltdata.config import apply_overrides, load_pipeline\n"
         "from ltdata.stages.ingest import ingest\n"
         f"p = apply_overrides(load_pipeline('language_table_real'), {{**{overrides!r}, 'camera.latency': 'auto'}})\n"
-        f"ingest({str(raw)!r}, {str(out)!r}, p, qa_plots=False)\n"
+        f"r = ingest({str(raw)!r}, {str(out)!r}, p, qa_plots=False)\n"
+        "assert r.rejected_episodes == 0 and r.episodes, r.summary()\n"
         "print(json.dumps(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))\n"
     )
     shutil.rmtree(out, ignore_errors=True)
@@ -225,8 +256,9 @@ def rss_child(raw: Path, out: Path, overrides: dict) -> float:
     return float(res.stdout.strip().splitlines()[-1])
 
 
-TARGETS = {"ratio_vs_demux": 2.0, "ratio_auto_vs_decode": 1.5, "confident_share": 0.9, "median_err_ms": 4.0, "max_err_ms": 10.0,
-           "max_err_over_stderr": 3.0, "aggregate_err_ms": 5.0, "frame_match_confident": 1.0, "slot_errors": 0, "rss_ratio": 1.2}
+TARGETS = {"ratio_vs_demux": 2.0, "ratio_auto_vs_decode": 1.5, "confident_share": 0.9, "median_err_ms": 4.0,
+           "max_err_ms": 10.0, "max_err_over_stderr": 3.0, "aggregate_err_ms": 5.0, "frame_match_confident": 1.0,
+           "slot_errors": 0, "rss_ratio": 1.2}
 AT_LEAST = {"confident_share", "frame_match_confident"}
 
 
@@ -237,22 +269,22 @@ def met(name: str, value: float) -> bool:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="3 + 3 real-style and 3 synthetic episodes of 15 s")
+    ap.add_argument("--quick", action="store_true", help="2 + 2 real-style and 3 synthetic episodes of 30 s")
     ap.add_argument("--workdir", type=Path, default=Path("bench_out/ingest"))
-    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of demux vs plain ingest (medians)")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of every run (the fastest counts)")
     args = ap.parse_args()
     corpora = [realstyle(args.workdir, args.quick), synthetic(args.workdir, args.quick)]
     results: dict[str, dict] = {}
     per_episode: dict[str, list[dict]] = {}
     for c in corpora:
         t, store = timings(c, args.workdir, args.rounds)
-        results[c.name], per_episode[c.name] = figures(c, t, store)
+        results[c.name], per_episode[c.name] = figures(c, t, store, args.workdir)
         results[c.name].update({f"{k}_s": v for k, v in t.items()})
 
     rs = corpora[0]
     some = sorted(p.name for p in rs.raw.iterdir() if p.name.startswith(rs.main))[:5]
-    rss1 = rss_child(replicate(rs.raw, some, 1, args.workdir / "rss_x1"), args.workdir / "store_rss1", PIPELINE_OVERRIDES)
-    rss4 = rss_child(replicate(rs.raw, some, 4, args.workdir / "rss_x4"), args.workdir / "store_rss4", PIPELINE_OVERRIDES)
+    rss1, rss4 = (rss_child(mirror(rs.raw, some, args.workdir / f"rss_x{k}", k), args.workdir / f"store_rss{k}",
+                            PIPELINE_OVERRIDES) for k in (1, 4))
 
     print_table(
         "latency per episode (realstyle; own = the episode's own estimate, stderr as stated)",
@@ -262,9 +294,11 @@ def main() -> None:
         ("episode", "true ms", "own ms", "stderr ms", "confident", "method", "used ms", "used err ms"),
     )
     header = ("figure", "target", *results)
-    names = ["ratio_vs_demux", "ratio_auto_vs_decode", "confident_share", "median_err_ms", "max_err_ms", "max_err_over_stderr",
-             "aggregate_err_ms", "frame_match_confident", "frame_match_all", "slot_errors", "episodes_per_s_plain",
-             "demux_s", "plain_s", "decode_s", "auto_s"]
+    names = ["ratio_vs_demux", "ratio_auto_vs_decode", "confident_share", "median_err_ms", "max_err_ms",
+             "max_err_over_stderr", "aggregate_err_ms", "frame_match_confident", "frame_match_truth_latency",
+             "frame_match_all", "slot_errors",
+             "episodes_per_s_plain", "cpu_ratio_vs_demux", "cpu_ratio_auto_vs_decode", "demux_s", "plain_s",
+             "decode_s", "auto_s"]
     rows = []
     for n in names:
         target = TARGETS.get(n)
@@ -281,8 +315,8 @@ def main() -> None:
     print(f"\nnot met: {', '.join(failed)}" if failed else "\nevery target met")
     figs = {f"{prefix}_{k}": round(v, 4) for prefix, c in (("rs", "realstyle"), ("syn", "synthetic"))
             for k, v in results[c].items() if np.isfinite(v)}
-    print(json.dumps({"bench": "ingest", "quick": args.quick, **figs, "rss_1x_mib": round(rss1), "rss_4x_mib": round(rss4),
-                      "target": TARGETS, "met": not failed}))
+    print(json.dumps({"bench": "ingest", "quick": args.quick, **figs, "rss_1x_mib": round(rss1),
+                      "rss_4x_mib": round(rss4), "target": TARGETS, "met": not failed}))
 
 
 if __name__ == "__main__":

@@ -4,7 +4,8 @@ Baseline: our env rendering like the public reference (TinyRenderer over the who
 every step, 24 substeps, IK every step). Fast: our default renderer with the same physics. Both
 envs replay the same seeds and actions, so their frames show the same states (PSNR). Also: steps/s
 without rendering, evaluator episodes/minute with 1 and 2 workers, and the oracle/random table of
-the reference protocol (BLOCK_8, seed 0, <= 200 steps; 50 episodes per family unless --quick).
+the reference protocol (parity mode, BLOCK_8, seed 0, <= 201 steps; 50 episodes per family unless
+--quick). The comparison with the public env itself is `benchmarks/sim_parity.py`.
 """
 
 from __future__ import annotations

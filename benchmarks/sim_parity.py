@@ -27,6 +27,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -150,7 +151,8 @@ def resets(pub: PublicEnv, n: int) -> dict:
     for fam in BOUNDED:
         pub("init", family=fam, seed=13, render=False)
         rows = [pub("reset", image=False) for _ in range(per_family)]
-        out["public"][fam] = [{"xy": np.array(r["layout"]["block_pose"])[:, :2], "target": np.array(r["layout"]["target"]),
+        out["public"][fam] = [{"xy": np.array(r["layout"]["block_pose"])[:, :2],
+                               "target": np.array(r["layout"]["target"]),
                                "goal": r["task"].get("target"), "far": r["task"].get("magnitude", 0) > 0.2,
                                "solved": r["task"]["solved"]} for r in rows]
         env = LanguageTableEnv(EnvConfig(family=fam, render_mode="none"))
@@ -181,84 +183,128 @@ def instruction_sets(pub: PublicEnv) -> dict:
     return out
 
 
-def oracles(pub: PublicEnv | None, episodes: int, workers: int) -> dict:
+def oracles(python: str, repo: str, episodes: int, public_episodes: int, workers: int) -> dict:
+    """Oracle success per family: ltdata's evaluator, and the public eval loop with the public oracle
+    (its episodes split into chunks over `workers` public processes, each chunk its own seed)."""
     out: dict = {"ltdata": {}, "public": {}}
     report = evaluate(EvalConfig(policy="oracle", episodes=episodes, workers=workers, seed=0))
     for f in report.families:
         out["ltdata"][f.family] = {"successes": f.successes, "episodes": f.episodes}
-    if pub is not None:
-        for fam in C.BENCHMARK_FAMILIES:
-            pub("init", family=fam, seed=0, render=False)
-            eps = pub("oracle", episodes=episodes, max_steps=C.DEFAULT_MAX_STEPS - 1)["episodes"]
-            out["public"][fam] = {"successes": sum(e["success"] for e in eps), "episodes": len(eps)}
+    chunk = 5
+    jobs = [(fam, k, min(chunk, public_episodes - k * chunk)) for fam in C.BENCHMARK_FAMILIES
+            for k in range((public_episodes + chunk - 1) // chunk)]
+    queue = list(jobs)
+    lock = threading.Lock()
+
+    def run() -> None:
+        pub = PublicEnv(python, repo)
+        try:
+            while True:
+                with lock:
+                    if not queue:
+                        return
+                    fam, k, n = queue.pop(0)
+                pub("init", family=fam, seed=100 + k, render=False)
+                eps = pub("oracle", episodes=n, max_steps=C.DEFAULT_MAX_STEPS - 1)["episodes"]
+                with lock:
+                    r = out["public"].setdefault(fam, {"successes": 0, "episodes": 0})
+                    r["successes"] += sum(e["success"] for e in eps)
+                    r["episodes"] += len(eps)
+        finally:
+            pub.close()
+
+    threads = [threading.Thread(target=run) for _ in range(max(1, workers))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
     return out
 
 
 # --- report ------------------------------------------------------------------------------------
-def summarise(looks_r: dict, track: dict, reset_r: dict, words: dict, orc: dict) -> dict:
-    pf = np.array(looks_r["psnr_fast"])
-    pr = np.array(looks_r["psnr_reference"])
-    print_table("render PSNR, ltdata vs public, same layout (dB)", [
-        ("fast", f"{np.median(pf):.1f}", f"{pf.min():.1f}", len(pf)),
-        ("reference", f"{np.median(pr):.1f}", f"{pr.min():.1f}", len(pr))], ("ltdata renderer", "median", "min", "layouts"))
-    te = {k: np.array(v) * 1000 for k, v in track.items()}
-    print_table("arm tracking |effector - target| after a step (mm)", [
-        (k, f"{v.mean():.2f}", f"{np.median(v):.2f}", f"{v.max():.2f}", len(v)) for k, v in te.items()],
-        ("side", "mean", "median", "max", "steps"))
-    stats = {}
-    rows = []
-    for side, fams in reset_r.items():
-        all_rows = [r for rs in fams.values() for r in rs]
-        cp = np.array([closest_pair(r["xy"]) for r in all_rows])
-        xy = np.concatenate([r["xy"] for r in all_rows])
-        eff = np.array([r["target"] for r in all_rows])
-        inside = {f: float(np.mean([inside_bounds(np.asarray(r["goal"])) for r in rs])) for f, rs in fams.items()}
-        far = float(np.mean([r["far"] for r in fams["block2relativelocation"]]))
-        solved_sep = float(np.mean([bool(r["solved"]) for r in fams["separate"]]))
-        stats[side] = {"resets": len(all_rows), "closest_median": float(np.median(cp)), "closest_p10": float(np.percentile(cp, 10)),
-                       "block_mean": xy.mean(0).tolist(), "block_std": xy.std(0).tolist(), "effector_mean": eff.mean(0).tolist(),
-                       "effector_std": eff.std(0).tolist(), "inside": inside, "far_share": far, "separate_solved": solved_sep}
-        rows.append((side, len(all_rows), f"{np.median(cp) * 1000:.1f}", f"{np.percentile(cp, 10) * 1000:.1f}",
-                     " ".join(f"{v:.3f}" for v in xy.mean(0)), " ".join(f"{v:.3f}" for v in xy.std(0)),
-                     " ".join(f"{v:.3f}" for v in eff.std(0)), f"{far:.0%}", f"{solved_sep:.0%}",
-                     " ".join(f"{inside[f]:.0%}" for f in BOUNDED)))
-    print_table("resets", rows, ("side", "resets", "closest med mm", "p10 mm", "block xy mean", "block xy std",
-                                 "effector std", "far share", "separate solved", "targets inside (rel b2brel sep)"))
-    print_table("instruction sets (parity grammar vs public sampler)", [
-        (k, v["public"], v["ltdata"], f"{v['ltdata_in_public']:.1%}", f"{v['public_in_ltdata']:.1%}") for k, v in words.items()],
-        ("board family", "public", "ltdata", "ltdata in public", "public in ltdata"))
-    orc_rows, orc_out = [], {}
-    for fam in C.BENCHMARK_FAMILIES:
-        row = [fam]
-        for side in ("ltdata", "public"):
-            r = orc[side].get(fam)
-            if r is None:
-                row.append("-")
-                continue
+def _reset_stats(fams: dict) -> dict:
+    rows = [r for rs in fams.values() for r in rs]
+    cp = np.array([closest_pair(r["xy"]) for r in rows])
+    xy = np.concatenate([r["xy"] for r in rows])
+    eff = np.array([r["target"] for r in rows])
+    return {"resets": len(rows), "closest_median": float(np.median(cp)), "closest_p10": float(np.percentile(cp, 10)),
+            "block_mean": xy.mean(0), "block_std": xy.std(0), "effector_std": eff.std(0),
+            "inside": {f: float(np.mean([inside_bounds(np.asarray(r["goal"])) for r in rs])) for f, rs in fams.items()},
+            "far_share": float(np.mean([r["far"] for r in fams["block2relativelocation"]])),
+            "separate_solved": float(np.mean([bool(r["solved"]) for r in fams["separate"]]))}
+
+
+def _xy(v) -> str:
+    return " ".join(f"{x:.3f}" for x in v)
+
+
+def _oracle_rates(orc: dict) -> dict:
+    out: dict = {}
+    for side, fams in orc.items():
+        for fam, r in fams.items():
             lo, hi = wilson_interval(r["successes"], r["episodes"])
-            orc_out.setdefault(side, {})[fam] = {"rate": r["successes"] / r["episodes"], "ci": [lo, hi], "episodes": r["episodes"]}
-            row.append(f"{r['successes'] / r['episodes']:.0%} [{lo:.0%}, {hi:.0%}] of {r['episodes']}")
-        orc_rows.append(tuple(row))
-    print_table("oracle success (BLOCK_8, Wilson 95 % interval)", orc_rows, ("family", "ltdata", "public"))
+            rate = r["successes"] / r["episodes"]
+            out.setdefault(side, {})[fam] = {"rate": rate, "ci": [lo, hi], "episodes": r["episodes"]}
+    return out
+
+
+def _oracle_ok(rates: dict) -> bool:
+    if "public" not in rates:
+        return False
+    return all(rates["ltdata"][f]["rate"] >= 0.95 and rates["ltdata"][f]["rate"] >= rates["public"][f]["rate"] - 0.10
+               for f in C.BENCHMARK_FAMILIES)
+
+
+def summarise(looks_r: dict, track: dict, reset_r: dict, words: dict, orc: dict) -> dict:
+    pf, pr = np.array(looks_r["psnr_fast"]), np.array(looks_r["psnr_reference"])
+    print_table("render PSNR, ltdata vs public, same layout (dB)",
+                [(name, f"{np.median(v):.1f}", f"{v.min():.1f}", len(v))
+                 for name, v in (("fast", pf), ("reference", pr))],
+                ("ltdata renderer", "median", "min", "layouts"))
+    te = {k: np.array(v) * 1000 for k, v in track.items()}
+    print_table("arm tracking |effector - target| after a step (mm)",
+                [(k, f"{v.mean():.2f}", f"{np.median(v):.2f}", f"{v.max():.2f}", len(v)) for k, v in te.items()],
+                ("side", "mean", "median", "max", "steps"))
+    stats = {side: _reset_stats(fams) for side, fams in reset_r.items()}
+    print_table("resets", [(side, st["resets"], f"{st['closest_median'] * 1000:.1f}", f"{st['closest_p10'] * 1000:.1f}",
+                            _xy(st["block_mean"]), _xy(st["block_std"]), _xy(st["effector_std"]),
+                            f"{st['far_share']:.0%}", f"{st['separate_solved']:.0%}",
+                            " ".join(f"{st['inside'][f]:.0%}" for f in BOUNDED))
+                           for side, st in stats.items()],
+                ("side", "resets", "closest med mm", "p10 mm", "block xy mean", "block xy std", "effector std",
+                 "far share", "separate solved", "targets inside (rel b2brel sep)"))
+    print_table("instruction sets (parity grammar vs public sampler)",
+                [(k, v["public"], v["ltdata"], f"{v['ltdata_in_public']:.1%}", f"{v['public_in_ltdata']:.1%}")
+                 for k, v in words.items()],
+                ("board family", "public", "ltdata", "ltdata in public", "public in ltdata"))
+    rates = _oracle_rates(orc)
+
+    def cell(side: str, fam: str) -> str:
+        r = rates.get(side, {}).get(fam)
+        return "-" if r is None else f"{r['rate']:.0%} [{r['ci'][0]:.0%}, {r['ci'][1]:.0%}] of {r['episodes']}"
+
+    print_table("oracle success (BLOCK_8, Wilson 95 % interval)",
+                [(f, cell("ltdata", f), cell("public", f)) for f in C.BENCHMARK_FAMILIES],
+                ("family", "ltdata", "public"))
     lt, pb = stats["ltdata"], stats["public"]
     checks = {
         "psnr": bool(np.median(pf) >= 30 and pf.min() >= 25),
-        "tracking": bool(abs(te["ltdata"].mean() - te["public"].mean()) <= 1 and abs(te["ltdata"].max() - te["public"].max()) <= 3),
+        "tracking": bool(abs(te["ltdata"].mean() - te["public"].mean()) <= 1
+                         and abs(te["ltdata"].max() - te["public"].max()) <= 3),
         "bounds": all(v == 1.0 for v in lt["inside"].values()),
         "closest_pair": bool(abs(lt["closest_median"] - pb["closest_median"]) <= 0.005),
         "instructions": all(v["ltdata_in_public"] == 1.0 and v["public_in_ltdata"] == 1.0 for v in words.values()),
-        "oracle": all(orc_out["ltdata"][f]["rate"] >= 0.95 and orc_out["ltdata"][f]["rate"] >= orc_out["public"][f]["rate"] - 0.10
-                      for f in C.BENCHMARK_FAMILIES) if "public" in orc_out else False,
+        "oracle": _oracle_ok(rates),
     }
-    return {"bench": "sim_parity", "psnr_median_db": round(float(np.median(pf)), 1), "psnr_min_db": round(float(pf.min()), 1),
-            "psnr_reference_median_db": round(float(np.median(pr)), 1),
+    return {"bench": "sim_parity", "psnr_median_db": round(float(np.median(pf)), 1),
+            "psnr_min_db": round(float(pf.min()), 1), "psnr_reference_median_db": round(float(np.median(pr)), 1),
             "tracking_mean_mm": {k: round(float(v.mean()), 2) for k, v in te.items()},
             "tracking_max_mm": {k: round(float(v.max()), 2) for k, v in te.items()},
             "closest_pair_median_mm": {k: round(v["closest_median"] * 1000, 1) for k, v in stats.items()},
             "resets": {k: v["resets"] for k, v in stats.items()},
             "inside_bounds": lt["inside"], "far_share": {k: round(v["far_share"], 3) for k, v in stats.items()},
             "instructions_equal": checks["instructions"],
-            "oracle": {side: {f: round(v["rate"], 3) for f, v in fams.items()} for side, fams in orc_out.items()},
+            "oracle": {side: {f: round(v["rate"], 3) for f, v in fams.items()} for side, fams in rates.items()},
             "checks": checks,
             "target": {"psnr_median_db": 30, "psnr_min_db": 25, "tracking_mean_mm_diff": 1, "tracking_max_mm_diff": 3,
                        "inside_bounds": 1.0, "closest_pair_median_mm_diff": 5, "instructions": "equal",
@@ -268,12 +314,15 @@ def summarise(looks_r: dict, track: dict, reset_r: dict, words: dict, orc: dict)
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--public-repo", default=os.environ.get("LT_PUBLIC_REPO"), help="checkout of google-research/language-table")
+    ap.add_argument("--public-repo", default=os.environ.get("LT_PUBLIC_REPO"),
+                    help="checkout of google-research/language-table")
     ap.add_argument("--public-python", default=os.environ.get("LT_PUBLIC_PYTHON"), help="python of a venv that runs it")
-    ap.add_argument("--quick", action="store_true", help="small counts (< 1 minute of each side's work is not promised)")
-    ap.add_argument("--layouts", type=int, default=50)
-    ap.add_argument("--resets", type=int, default=300)
-    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--quick", action="store_true", help="small counts, for a smoke run (minutes, not one)")
+    ap.add_argument("--layouts", type=int, help="layouts rendered on both sides (default 50; --quick 5)")
+    ap.add_argument("--resets", type=int, help="resets per side (default 300; --quick 15)")
+    ap.add_argument("--episodes", type=int, help="ltdata oracle episodes per family (default 50; --quick 4)")
+    ap.add_argument("--public-episodes", type=int, help="public oracle episodes per family (default 50; --quick 2; "
+                    "the public RRT oracle is slow)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     repo, python = args.public_repo, args.public_python
@@ -283,8 +332,10 @@ def main() -> None:
               "LT_PUBLIC_PYTHON; docs/sim.md says how to make them): nothing to compare")
         print(json.dumps({"bench": "sim_parity", "public": None, "target": "see docs/sim.md", "met": None}))
         return
-    if args.quick:
-        args.layouts, args.resets, args.episodes = 5, 15, 4
+    defaults = (5, 15, 4, 2) if args.quick else (50, 300, 50, 50)
+    for name, value in zip(("layouts", "resets", "episodes", "public_episodes"), defaults):
+        if getattr(args, name) is None:
+            setattr(args, name, value)
     pub = PublicEnv(python, repo)
     t0 = time.perf_counter()
     try:
@@ -292,10 +343,12 @@ def main() -> None:
         track = tracking(pub, max(2, args.layouts // 5), 30)
         reset_r = resets(pub, args.resets)
         words = instruction_sets(pub)
-        orc = oracles(pub, args.episodes, args.workers)
     finally:
         pub.close()
+    orc = oracles(python, repo, args.episodes, args.public_episodes, args.workers)
     summary = summarise(looks_r, track, reset_r, words, orc)
+    summary["counts"] = {"layouts": args.layouts, "resets_per_side": args.resets, "episodes": args.episodes,
+                         "public_episodes": args.public_episodes}
     print(f"\n({time.perf_counter() - t0:.0f} s)")
     print(json.dumps(summary))
 

@@ -94,10 +94,11 @@ class Worker:
             task.update(block=info.block, other=info.target_block, where=SIDES[info.direction],
                         target=[float(v) for v in info.target_translation])
         elif self.family == "separate":
-            task.update(block=info.block, avoid=list(info.avoid_blocks), target=[float(v) for v in info.target_translation])
+            task.update(block=info.block, avoid=list(info.avoid_blocks),
+                        target=[float(v) for v in info.target_translation])
         elif self.family == "point2block":
             task.update(block=info.block_target)
-        task["solved"] = bool(r.reward(env._compute_state(request_task_update=False))[1]) if self.family != "separate" else None
+        task["solved"] = bool(r.reward(env._compute_state(request_task_update=False))[1])
         return task
 
     def reset(self, image: bool = True) -> dict:
@@ -112,7 +113,8 @@ class Worker:
         env = self.env
         p = env.pybullet_client
         for b, (x, y), a in zip(env._blocks_on_table, xy, yaw):
-            p.resetBasePositionAndOrientation(env._block_to_pybullet_id[b], [x, y, 0.0], p.getQuaternionFromEuler([np.pi / 2, 0, a]))
+            upright = p.getQuaternionFromEuler([np.pi / 2, 0, a])
+            p.resetBasePositionAndOrientation(env._block_to_pybullet_id[b], [x, y, 0.0], upright)
         for _ in range(substeps):
             p.stepSimulation()
         return {"layout": self._layout()}
@@ -186,7 +188,8 @@ def conditions(family: str, board: list[str], reward):
         for a in board:
             for d in rel.DIRECTIONS:
                 for mode in rel.MAGNITUDES:
-                    yield f"{a}|{DIRECTIONS[d]}|{mode}", lambda a=a, d=d, m=mode: reward._sample_instruction(a, m, d, board)
+                    yield (f"{a}|{DIRECTIONS[d]}|{mode}",
+                           lambda a=a, d=d, m=mode: reward._sample_instruction(a, m, d, board))
     elif family == "block2blockrelativelocation":
         from language_table.environments.rewards.block2block_relative_location import DIRECTIONS as SIDE_DIRS
 
@@ -207,38 +210,31 @@ def conditions(family: str, board: list[str], reward):
             yield a, lambda a=a: reward._sample_instruction(a, board)
 
 
-class Scripted:
-    """A stand-in for the sampler's random generator that takes a given branch at each choice."""
-
-    def __init__(self, path: list[int]):
-        self.path, self.sizes, self.taken = path, [], []
-
-    def choice(self, options, *args, **kwargs):
-        options = list(options)
-        k = len(self.taken)
-        i = self.path[k] if k < len(self.path) else 0
-        self.sizes.append(len(options))
-        self.taken.append(i)
-        return options[i]
-
-
 def exhaust(reward, call) -> set[str]:
-    """Every string `call` can return: a depth-first walk over all branches of its choices. The
-    separate sampler draws from numpy's global generator, so that is scripted for the walk too."""
-    out: set[str] = set()
-    stack: list[list[int]] = [[]]
+    """Every string `call` can return, by ltdata's choice walker (sim/choices.py, loaded by path: it
+    is standard library only). The separate sampler draws from numpy's global generator, so that
+    is scripted for the walk too."""
     saved = np.random.choice
+
+    def run(chooser):
+        reward._rng = chooser
+        np.random.choice = chooser.choice
+        return call()
+
     try:
-        while stack:
-            rng = Scripted(stack.pop())
-            reward._rng = rng
-            np.random.choice = rng.choice
-            out.add(str(call()))
-            for k in range(len(rng.path), len(rng.sizes)):
-                stack += [rng.taken[:k] + [alt] for alt in range(1, rng.sizes[k])]
+        return _choices().exhaust(run)
     finally:
         np.random.choice = saved
-    return out
+
+
+def _choices():
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "ltdata", "sim", "choices.py")
+    spec = importlib.util.spec_from_file_location("ltdata_sim_choices", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def encode(rgb: np.ndarray) -> str:

@@ -11,6 +11,7 @@ from typing import Any, Callable
 import typer
 from rich.console import Console
 from rich.markup import escape
+from rich.measure import Measurement
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -19,8 +20,9 @@ from ltdata.errors import EXIT_FAILURE, LtdataError
 from ltdata.extras import require_extra
 from ltdata.schema import Reject
 
-console = Console(stderr=True)
-out = Console()
+# soft wrap by default: a message or path is never broken at the terminal width (it reads and greps whole)
+console = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
 
 
 _OS_REASONS = {
@@ -112,6 +114,17 @@ def progress_bar() -> Progress:
     )
 
 
+def print_table(table: Table, to: Console = out) -> None:
+    """A table at its natural width, never squeezed into a narrow terminal: a cell split over lines reads
+    (and greps) badly; a terminal narrower than the table soft-wraps its lines instead."""
+    natural = Measurement.get(to, to.options.update(max_width=10_000), table).maximum
+    if natural <= to.width:
+        to.print(table)
+        return
+    wide = Console(file=to.file, width=natural, color_system=to.color_system, force_terminal=to.is_terminal)
+    wide.print(table)
+
+
 def print_rejects(rejects: list[Reject], limit: int = 8) -> None:
     if not rejects:
         return
@@ -121,7 +134,7 @@ def print_rejects(rejects: list[Reject], limit: int = 8) -> None:
         table.add_column(col)
     for (stage, reason), n in sorted(counts.items()):
         table.add_row(stage, reason, str(n))
-    console.print(table)
+    print_table(table, console)
     for r in rejects[:limit]:
         console.print(f"  {escape(str(r))}", highlight=False, soft_wrap=True)
     if len(rejects) > limit:

@@ -12,7 +12,7 @@ from rich.table import Table
 from ltdata.sim import constants as C
 from ltdata.store import atomic_write_json
 
-from .common import console, out, parse_list, progress_bar, require_policy_extras, user_errors
+from .common import console, out, parse_list, print_table, progress_bar, require_policy_extras, user_errors
 
 
 @user_errors
@@ -43,7 +43,7 @@ def eval_command(
 
         conds = conditions(block_pool(block_set)[0], fams)
         for c in conds:
-            out.print(c.label(), highlight=False)
+            out.print(c.label(), highlight=False, soft_wrap=True)
         console.print(f"{len(conds)} task conditions", highlight=False)
         return
     cfg = EvalConfig(policy=policy, families=fams, episodes=episodes, max_steps=max_steps, seed=seed, workers=workers,
@@ -70,4 +70,4 @@ def eval_command(
     for f in report.families:
         table.add_row(f.family, f"{f.success_rate:.1%}", f"{f.success_ci[0]:.1%}-{f.success_ci[1]:.1%}",
                       f"{f.spl:.3f}", f"{f.spl_ci[0]:.3f}-{f.spl_ci[1]:.3f}", f"{f.mean_steps:.1f}")
-    out.print(table)
+    print_table(table)

@@ -27,8 +27,8 @@ def ingest_command(
     frame_choice: Optional[str] = typer.Option(None, help="latest | nearest frame per tick."),
     time_unit: Optional[str] = typer.Option(None, help="Time unit of robot log and frame times: s|ms|us|ns|auto."),
     workers: int = typer.Option(1, "--workers", "-j", help="Episodes processed in parallel."),
-    strict: bool = typer.Option(False, help="Fail at the first rejected episode (tick-level drops are data, not errors)."),
-    strict_ticks: bool = typer.Option(False, help="Fail at the first reject of any kind, dropped ticks and rows included."),
+    strict: bool = typer.Option(False, help="Fail at the first rejected episode (dropped ticks are data, not errors)."),
+    strict_ticks: bool = typer.Option(False, help="Fail at the first reject of any kind, dropped ticks included."),
     qa: bool = typer.Option(True, help="Write a sync QA picture per episode."),
     set_: list[str] = typer.Option([], "--set", help="Override any pipeline value: section.key=value."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -59,8 +59,8 @@ def ingest_command(
             hours[0] += h
             bar.update(tasks[phase], advance=n, extra=f"{hours[0]:.2f} h" if phase == "sync" else "")
 
-        report = ingest(raw_dir, out_dir, pipe, executor=LocalExecutor(workers), strict=strict, strict_ticks=strict_ticks,
-                        qa_plots=qa, progress=on_progress)
+        report = ingest(raw_dir, out_dir, pipe, executor=LocalExecutor(workers), strict=strict,
+                        strict_ticks=strict_ticks, qa_plots=qa, progress=on_progress)
     s = {**report.summary(), "latency": _latencies(report.latencies), "overrides": [o.to_dict() for o in overrides]}
     if as_json:
         out.print_json(json.dumps(s))
@@ -78,8 +78,8 @@ def ingest_command(
             + (f" +- {r['stderr_ms']:g}" if r["stderr_ms"] is not None else "") + f" ({r['source']})"
             for r in shown) + more, highlight=False, soft_wrap=True)
     for r in (r for r in s["latency"] if r["source"] == "fallback"):
-        console.print(f"[yellow]latency_fallback[/] {r['episode_id']}/{r['camera']}: {r['latency_ms']:g} ms, {r['why']}",
-                      highlight=False, soft_wrap=True)
+        console.print(f"[yellow]latency_fallback[/] {r['episode_id']}/{r['camera']}: {r['latency_ms']:g} ms, "
+                      f"{r['why']}", highlight=False, soft_wrap=True)
     print_overrides(overrides)
     print_rejects(report.rejects)
 
@@ -90,8 +90,8 @@ def _latencies(chosen: list[dict]) -> list[dict]:
     def ms(v: float | None) -> float | None:
         return None if v is None else round(1e3 * v, 1)
 
-    return [{"episode_id": r["episode_id"], "camera": r["camera"], "latency_ms": ms(r["latency_s"]), "source": r["method"],
-             "stderr_ms": ms(r["stderr_s"]), "why": r["why"]} for r in chosen]
+    return [{"episode_id": r["episode_id"], "camera": r["camera"], "latency_ms": ms(r["latency_s"]),
+             "source": r["method"], "stderr_ms": ms(r["stderr_s"]), "why": r["why"]} for r in chosen]
 
 
 def _ingest_rlds(rlds_dir: Path, out_dir: Path, pipe: Pipeline, strict: bool, as_json: bool,

@@ -13,7 +13,7 @@ from ltdata.config import Override, apply_overrides, gather_overrides, parse_pip
 from ltdata.errors import InputError, UsageError
 from ltdata.store import Store
 
-from .common import console, out, print_overrides, print_rejects, progress_bar, user_errors
+from .common import console, out, print_overrides, print_rejects, print_table, progress_bar, user_errors
 
 labels_app = typer.Typer(help="Annotation tools: export tasks to label, import their exports.", no_args_is_help=True)
 
@@ -106,14 +106,14 @@ def stats_command(
     table.add_column("value", justify="right")
     for k, v in stats.rows():
         table.add_row(k, v)
-    out.print(table)
+    print_table(table)
     if stats.per_annotator:
         per = Table(title="demonstrations per annotator")
         per.add_column("annotator")
         per.add_column("demonstrations", justify="right")
         for k, v in stats.per_annotator.items():
             per.add_row(k, f"{v:,}")
-        out.print(per)
+        print_table(per)
     console.print(f"histograms: {picture}", highlight=False)
 
 

@@ -8,9 +8,10 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
+from ltdata.errors import UsageError
 from ltdata.robot.safety import SafetyConfig
 
-from .common import console, out, require_policy_extras, user_errors
+from .common import console, out, print_table, require_policy_extras, user_errors
 
 
 def _say(text: str) -> None:
@@ -28,7 +29,7 @@ def _summary(result) -> None:
         p50, p99 = (np.percentile(err, [50, 99]) if err.size else (float("nan"), float("nan")))
         table.add_row(name, str(st.ticks), str(st.actions_sent), f"{p50:.1f}", f"{p99:.1f}", str(st.slow_steps),
                       str(st.skipped_ticks), str(st.watchdog_fires), str(st.stale_frames))
-    out.print(table)
+    print_table(table)
     for ep in result.episodes:
         out.print(f"recorded {ep}", highlight=False)
 
@@ -102,7 +103,7 @@ def collect_robot_command(
     from ltdata.robot.teleop import TeleopInput, keyboard_loop
 
     if teleop not in ("web", "keyboard"):
-        raise typer.BadParameter("--teleop must be web or keyboard")
+        raise UsageError("--teleop must be web or keyboard")  # one unwrapped line, like every usage error
     spec = _spec(robot, camera, "teleop", rate, "", False, max_speed, camera_latency, "none", seed, None, None, "cpu")
     spec.teleop_speed_m_s = speed
     source = TeleopInput()

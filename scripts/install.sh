@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Creates .venv with the exact dev/CI environment (pins: requirements/dev.txt) and installs ltdata
 # into it (editable). Safe to re-run. Needs Python 3.11; installs FFmpeg's shared libraries (for torchcodec) with apt when missing.
-# `--tests` also makes what only the test suite needs: a Python 3.12 venv with the newest stock LeRobot
-# (.venv-lerobot-newest, pins: requirements/lerobot-newest.txt) for the interop tests.
+# `--tests` also makes what only the test suite needs: Debian's chromium (browser tests) and a Python 3.12
+# venv with the newest stock LeRobot (.venv-lerobot-newest, pins: requirements/lerobot-newest.txt).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -41,14 +41,6 @@ elif ffmpeg_missing; then
   echo "warning: FFmpeg shared libraries not found and no apt-get; install FFmpeg (libavcodec etc.) for torchcodec" >&2
 fi
 
-# Debian's chromium: the browser the tests of `ltdata annotate` / `ltdata view` drive with Playwright
-# (never `playwright install`, which downloads a browser build of its own).
-if command -v apt-get >/dev/null 2>&1 && [ ! -x /usr/bin/chromium ]; then
-  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
-  $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium >/dev/null
-fi
-
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/pip install -q --upgrade pip
 .venv/bin/pip install -q -r requirements/dev.txt
@@ -58,6 +50,13 @@ fi
 echo "ltdata installed in .venv ($(.venv/bin/python --version))"
 
 if [ "$WITH_TESTS" = 1 ]; then
+  # Debian's chromium: the browser the tests of `ltdata annotate` / `ltdata view` drive with Playwright
+  # (never `playwright install`, which downloads a browser build of its own).
+  if command -v apt-get >/dev/null 2>&1 && [ ! -x /usr/bin/chromium ]; then
+    SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium >/dev/null
+  fi
   PY312=""
   if python3.12 --version >/dev/null 2>&1; then PY312="$(command -v python3.12)"; fi
   [ -n "$PY312" ] || PY312="$(ls -d "$HOME"/.pyenv/versions/3.12*/bin/python3.12 2>/dev/null | sort -V | tail -1 || true)"

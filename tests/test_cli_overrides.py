@@ -8,7 +8,6 @@ by a recorder that stops the command, so each flag/--set pair costs milliseconds
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Any, Callable
 
 import pytest

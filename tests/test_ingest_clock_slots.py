@@ -14,7 +14,8 @@ from ltdata.sync.clock import fit_frame_clock
 from .conftest import small_pipeline
 
 
-def _receive(seed: int, duration_s: float, drop_rate: float, jitter_s: float = 0.005) -> tuple[np.ndarray, np.ndarray, float]:
+def _receive(seed: int, duration_s: float, drop_rate: float,
+             jitter_s: float = 0.005) -> tuple[np.ndarray, np.ndarray, float]:
     """Receive times of a 30 Hz camera whose clock is a few ppm off: capture jitter 1 ms, receive jitter,
     drops, frames in order (a late frame holds up the next). Returns (receive ns, true slots, period s)."""
     rng = np.random.default_rng(seed)

@@ -31,6 +31,10 @@ def _manifest(ep, **kw):
     (ep / "manifest.json").write_text(json.dumps(m))
 
 
+def _row_rejects(report):
+    return [(r.record, r.reason) for r in report.rejects if r.file.endswith("robot.parquet")]
+
+
 def _only(report, reason):
     found = [r for r in report.rejects if r.reason == reason]
     assert found, [str(r) for r in report.rejects]
@@ -57,7 +61,8 @@ def test_a_clock_jump_of_days_is_a_reject_not_a_grid(make_episode, tmp_path, whe
     if where in ("robot", "both"):
         _set_time(ep / "robot.parquet", lambda t: np.where(np.arange(t.size) >= 300, t + DAYS_11_6, t))
     if where in ("camera", "both"):
-        _set_time(ep / "main.frames.parquet", lambda t: np.where(np.arange(t.size) >= 90, t + DAYS_11_6, t), "receive_time")
+        _set_time(ep / "main.frames.parquet", lambda t: np.where(np.arange(t.size) >= 90, t + DAYS_11_6, t),
+                  "receive_time")
     report = ingest(ep.parent, tmp_path / "store", small_pipeline(), qa_plots=False)
     assert report.episodes == 0
     bad = _only(report, "implausible_span")[0]
@@ -70,7 +75,7 @@ def test_one_row_jumped_ahead_loses_only_that_row(make_episode, tmp_path):
     _set_time(ep / "robot.parquet", lambda t: np.where(np.arange(t.size) == 200, t + DAYS_11_6, t))
     report = ingest(ep.parent, tmp_path / "store", small_pipeline(), qa_plots=False)
     assert report.episodes == 1
-    assert [(r.record, r.reason) for r in report.rejects if r.file.endswith("robot.parquet")] == [("row 200", "non_monotonic_time")]
+    assert _row_rejects(report) == [("row 200", "non_monotonic_time")]
 
 
 def test_one_swapped_pair_of_rows_drops_one_row_and_reports_it(make_episode, tmp_path):
@@ -83,7 +88,8 @@ def test_one_swapped_pair_of_rows_drops_one_row_and_reports_it(make_episode, tmp
     report = ingest(ep.parent, tmp_path / "store", small_pipeline(), qa_plots=False)
     assert report.episodes == 1
     dropped = [r for r in report.rejects if r.file.endswith("robot.parquet")]
-    assert len(dropped) == 1 and dropped[0].reason == "non_monotonic_time" and dropped[0].record in ("row 150", "row 151")
+    assert len(dropped) == 1 and dropped[0].reason == "non_monotonic_time"
+    assert dropped[0].record in ("row 150", "row 151")
     store = Store.open(tmp_path / "store")
     assert store.episode_meta("swap")["robot_log"]["rows"] == table.num_rows - 1
     ref = Store.open(tmp_path / "ref").steps("swap")
@@ -97,7 +103,7 @@ def test_a_repeated_row_is_a_duplicate_row_not_a_lost_episode(make_episode, tmp_
     pq.write_table(table.take(pa.array(order)), ep / "robot.parquet")
     report = ingest(ep.parent, tmp_path / "store", small_pipeline(), qa_plots=False)
     assert report.episodes == 1
-    assert [(r.record, r.reason) for r in report.rejects if r.file.endswith("robot.parquet")] == [("row 100", "duplicate_time")]
+    assert _row_rejects(report) == [("row 100", "duplicate_time")]
 
 
 def test_more_than_the_allowed_share_out_of_order_rejects_the_episode(make_episode, tmp_path):

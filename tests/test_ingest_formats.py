@@ -181,8 +181,8 @@ def test_dotted_set_keys_map_single_columns(make_episode, tmp_path):
 
     ep, ref = _reference_steps(make_episode, tmp_path)
     table = pq.read_table(ep / "robot.parquet")
-    pq.write_table(table.rename_columns(["stamp" if c == "time" else "ee_x" if c == "effector_x" else c for c in table.column_names]),
-                   ep / "robot.parquet")
+    renamed = {"time": "stamp", "effector_x": "ee_x"}
+    pq.write_table(table.rename_columns([renamed.get(c, c) for c in table.column_names]), ep / "robot.parquet")
     f = pq.read_table(ep / "main.frames.parquet")
     pq.write_table(f.rename_columns(["timestamp"]), ep / "main.frames.parquet")
     overrides = parse_set_option(["robot_log.columns.effector_x=ee_x", "robot_log.columns.time=stamp",

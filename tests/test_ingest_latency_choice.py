@@ -11,7 +11,8 @@ from ltdata.stages.ingest import aggregate_latency, choose_latencies
 MAX_SE = 0.005
 
 
-def _est(eid: str, robot: str, latency: float | None, stderr: float | None, confident: bool, camera: str = "main") -> dict:
+def _est(eid: str, robot: str, latency: float | None, stderr: float | None, confident: bool,
+         camera: str = "main") -> dict:
     return {"episode_id": eid, "robot_id": robot,
             "cameras": {camera: {"latency_s": latency, "stderr_s": stderr, "confident": confident, "why": "test"}}}
 

@@ -51,7 +51,8 @@ def test_recorder_files_ingest_with_their_names_and_layouts(tmp_path, faststart,
 
 def test_the_frame_time_column_must_be_named(tmp_path):
     ep, _ = _episode(tmp_path / "raw", "e", False, True)
-    pipe = apply_overrides(load_pipeline("language_table_real"), {"robot_log.columns": PIPELINE_OVERRIDES["robot_log.columns"]})
+    columns_only = {"robot_log.columns": PIPELINE_OVERRIDES["robot_log.columns"]}
+    pipe = apply_overrides(load_pipeline("language_table_real"), columns_only)
     report = ingest(ep.parent, tmp_path / "store", pipe, qa_plots=False)
     (bad,) = [r for r in report.rejects if r.reason == "missing_column"]
     assert bad.file.endswith("cam0_timestamps.parquet") and "camera.frame_times.columns.receive_time" in bad.message
@@ -98,7 +99,8 @@ def test_a_partial_overlap_of_camera_and_robot_log(tmp_path):
     """Camera and robot log start and stop up to 1 s apart: the grid covers only what both cover."""
     spec = RealStyleSpec("o", duration_s=6.0, seed=9, width=192, height=108, overlap_s=1.0)
     truth = write_episode(tmp_path / "raw", spec)
-    report = ingest(tmp_path / "raw", tmp_path / "store", _pipeline(**{"camera.latency": truth.latency_s}), qa_plots=False)
+    pipe = _pipeline(**{"camera.latency": truth.latency_s})
+    report = ingest(tmp_path / "raw", tmp_path / "store", pipe, qa_plots=False)
     assert report.episodes == 1
     store = Store.open(tmp_path / "store")
     ticks = store.steps("o")["time_ns"].to_numpy()
@@ -106,4 +108,5 @@ def test_a_partial_overlap_of_camera_and_robot_log(tmp_path):
     captures = truth.capture_ns
     assert ticks[0] >= max(log[0], captures[0] - 3_000_000)
     assert ticks[-1] <= min(log[-1], captures[-1] + 70_000_000)  # a tick may take a frame up to two periods old
-    assert store.episodes()["n_steps"].to_pylist()[0] >= int((min(log[-1], captures[-1]) - max(log[0], captures[0])) / 2e8) - 1
+    shared_s = (min(log[-1], captures[-1]) - max(log[0], captures[0])) / 1e9
+    assert store.episodes()["n_steps"].to_pylist()[0] >= int(shared_s * 5) - 1

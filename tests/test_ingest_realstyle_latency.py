@@ -90,11 +90,10 @@ def test_nothing_confident_uses_the_default_and_warns(recorded, tmp_path):
     raw = tmp_path / "raw"
     _copy(recorded / "rec001", raw, "alone", still=True)
     out = tmp_path / "store"
-    result = CliRunner().invoke(app, ["ingest", str(raw), "--out", str(out), "--camera-latency", "auto",
-                                      *(f"--set={k}.{c}={v}" for k, m in PIPELINE_OVERRIDES.items() if isinstance(m, dict)
-                                        for c, v in m.items()),
-                                      "--set", "camera.width=320", "--set", "camera.height=180"],
-                                env={"COLUMNS": "40"})
+    dotted = [f"--set={k}.{c}={v}" for k, m in PIPELINE_OVERRIDES.items() if isinstance(m, dict) for c, v in m.items()]
+    args = ["ingest", str(raw), "--out", str(out), "--camera-latency", "auto", *dotted,
+            "--set", "camera.width=320", "--set", "camera.height=180"]
+    result = CliRunner().invoke(app, args, env={"COLUMNS": "40"})
     assert result.exit_code == 0, result.output
     assert "latency_fallback" in result.output and "alone/cam0" in result.output
     store = Store.open(out)
@@ -111,7 +110,8 @@ def test_a_manifest_latency_wins_and_is_not_estimated(recorded, tmp_path):
     m["cameras"][0]["latency_ms"] = 119.5
     (ep / "manifest.json").write_text(json.dumps(m))
     for latency in ("auto", "0.08"):
-        report = ingest(ep.parent, tmp_path / f"store_{latency}", _pipeline(**{"camera.latency": latency}), qa_plots=False)
+        pipe = _pipeline(**{"camera.latency": latency})
+        report = ingest(ep.parent, tmp_path / f"store_{latency}", pipe, qa_plots=False)
         (lat,) = report.latencies
         assert (lat["method"], lat["latency_s"]) == ("manifest", 0.1195)
     cached = json.loads((tmp_path / "store_auto" / LATENCY_DIR / "given.json").read_text())

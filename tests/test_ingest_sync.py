@@ -81,7 +81,8 @@ def test_choose_frames_latest_and_nearest():
 def test_one_dropped_frame_before_a_tick_is_not_a_gap(make_episode, tmp_path):
     """language_table_real tolerates two frame periods (as the sim pipeline): a lone drop keeps the run."""
     ep, _ = make_episode("drops", duration_s=12.0, drop_rate=0.08, seed=2)
-    one_period = ingest(ep.parent, tmp_path / "one", small_pipeline(**{"sync.frame_tolerance_s": 1 / 30}), qa_plots=False)
+    one_period_pipe = small_pipeline(**{"sync.frame_tolerance_s": 1 / 30})
+    one_period = ingest(ep.parent, tmp_path / "one", one_period_pipe, qa_plots=False)
     default = ingest(ep.parent, tmp_path / "two", small_pipeline(), qa_plots=False)
     assert [r for r in one_period.rejects if r.reason == "frame_gap"]  # the old default lost these steps
     assert not [r for r in default.rejects if r.reason == "frame_gap"]

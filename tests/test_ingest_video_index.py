@@ -51,7 +51,13 @@ def test_sample_tables_give_the_demuxed_pts(tmp_path, name, options, container_o
     track = read_mp4_track(path)
     assert track is not None and track.pts is not None and track.first_sample_past_eof() is None
     np.testing.assert_array_equal(np.sort(track.pts), _demuxed_pts(path))
-    np.testing.assert_array_equal(probe_video(path).pts, _demuxed_pts(path))
+    info = probe_video(path)
+    np.testing.assert_array_equal(info.pts, _demuxed_pts(path))
+    with av.open(str(path)) as c:  # what the tables say is what FFmpeg says
+        s = c.streams.video[0]
+        assert (info.codec, info.width, info.height, info.stream_index) == (s.codec_context.name, s.codec_context.width,
+                                                                          s.codec_context.height, s.index)
+        assert info.time_base == (s.time_base.numerator, s.time_base.denominator)
 
 
 def _offset_start(path: Path) -> Path:
@@ -70,7 +76,8 @@ def _offset_start(path: Path) -> Path:
 
 
 def test_files_the_tables_cannot_describe_are_demuxed(tmp_path):
-    fragmented = _write(tmp_path / "fragmented.mp4", options={"bf": "0"}, container_options={"movflags": "frag_keyframe+empty_moov"})
+    fragmented = _write(tmp_path / "fragmented.mp4", options={"bf": "0"},
+                        container_options={"movflags": "frag_keyframe+empty_moov"})
     assert read_mp4_track(fragmented) is None
     np.testing.assert_array_equal(probe_video(fragmented).pts, _demuxed_pts(fragmented))
     offset = _offset_start(tmp_path / "offset.mp4")
@@ -81,8 +88,9 @@ def test_files_the_tables_cannot_describe_are_demuxed(tmp_path):
 
 @pytest.mark.parametrize("options", [{"bf": "0"}, {}])
 def test_the_fast_path_is_taken_with_and_without_bframes(tmp_path, monkeypatch, options):
+    """Plain ingest reads a one-track MP4's tables only: no demux, and no FFmpeg open (which probes)."""
     path = _write(tmp_path / "v.mp4", options=options)
-    monkeypatch.setattr(video_mod, "_demux", lambda *a: pytest.fail("demuxed although the tables describe the track"))
+    monkeypatch.setattr(video_mod, "_open", lambda *a: pytest.fail("opened although the tables describe the track"))
     assert video_mod.probe_video(path).n_frames == 40
 
 

@@ -158,3 +158,14 @@ def test_block_geometry(shape):
     area = 0.5 * (np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
     assert 0.85 * area * C.BLOCK_HEIGHT < volume <= area * C.BLOCK_HEIGHT
     assert np.all(verts[:, 2] >= 0) and np.isclose(verts[:, 2].max(), C.BLOCK_HEIGHT)
+
+
+def test_ltdata_grammar_reads_back_and_sides_are_prepositions():
+    from ltdata.sim.instructions import parse_instruction, wordings
+
+    board = C.BLOCK_SETS["BLOCK_8"]
+    for w in wordings(board, ("block2blockrelativelocation", "block2relativelocation")):
+        for text in phrasings("ltdata", w):
+            assert "to the above" not in text and "to the below" not in text and "the the" not in text
+            (r,) = parse_instruction(text, board, "ltdata")
+            assert (r.family, r.block, r.other, r.where, r.distance) == (w.family, w.block, w.other, w.where, w.distance)

@@ -130,3 +130,12 @@ def test_checkpoint_folders_are_readable_by_group_and_others(toy_dataset, tmp_pa
     plain.mkdir()  # what the umask gives any other output folder
     for folder in (result.checkpoint, result.checkpoint.parent / "step_000001"):
         assert stat.S_IMODE(folder.stat().st_mode) == stat.S_IMODE(plain.stat().st_mode) != 0o700
+
+
+def test_a_split_smaller_than_one_batch_is_an_error_not_a_silent_hang(toy_dataset, tmp_path):  # noqa: F811
+    from ltdata.errors import InputError
+
+    cfg = tiny_config(2)
+    cfg.batch_size, cfg.tensorboard = 64, False  # about 30 training samples: drop_last leaves no batch
+    with pytest.raises(InputError, match="does not fill one batch of 64"):
+        train(toy_dataset, tmp_path / "run", cfg)

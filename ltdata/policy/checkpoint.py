@@ -23,10 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from ..config import parse_dataclass
 from ..errors import InputError, LtdataError
+from ..extras import torch
 from ..schema import SIM_RGB
 from ..store import atomic_write_json, new_tmp_dir, replace_dir
 from .lava import Lava, LavaConfig

@@ -18,7 +18,7 @@ from typing import Any, Callable, Literal
 import numpy as np
 
 from ..config import load_toml_dataclass
-from ..errors import LtdataError
+from ..errors import InputError, LtdataError
 from ..extras import require_extra, torch
 from ..store import atomic_write_bytes, fingerprint
 from .checkpoint import PolicyMeta, load_train_state, load_weights, save_checkpoint
@@ -218,12 +218,18 @@ class Trainer:
             self.train_stream.set_epoch(self.epoch)
             loader = make_loader(self.train_stream, self.cfg.batch_size, self.cfg.loader.num_workers,
                                  pin_memory=self.device.type == "cuda")
-            skip = self.batch_in_epoch
+            skip, seen = self.batch_in_epoch, 0
             for i, batch in enumerate(loader):
+                seen = i + 1
                 if i < skip:
                     continue
                 self.batch_in_epoch = i + 1
                 yield batch
+            if not seen:  # an epoch without one full batch would loop here forever, silently
+                windows = sum(e.length for e in self.train_stream.episodes)
+                raise InputError(f"{self.ds.root}: the training split ({len(self.train_stream.episodes)} episode(s), "
+                                 f"{windows} samples) does not fill one batch of {self.cfg.batch_size} (per loader "
+                                 "worker); lower --batch-size or --workers, or train on more data")
             self.epoch, self.batch_in_epoch = self.epoch + 1, 0
 
     def run(self, resume: bool = False, on_step: Callable[[int, int, float], None] | None = None,

@@ -48,7 +48,8 @@ def _heart(size: float, n: int = 24) -> list[Corner]:
     pts -= (pts.max(axis=0) + pts.min(axis=0)) / 2
     pts *= size / (pts.max(axis=0) - pts.min(axis=0)).max()
     # The parametric curve runs clockwise; the notch and the tip (on x = 0) get fillets.
-    return [(float(px), float(py), 0.003 if abs(px) < 1e-9 else 0.0, 3 if abs(px) < 1e-9 else 1) for px, py in pts[::-1]]
+    on_axis = np.abs(pts[::-1, 0]) < 1e-9
+    return [(float(px), float(py), 0.003 if axis else 0.0, 3 if axis else 1) for (px, py), axis in zip(pts[::-1], on_axis)]
 
 
 # The paper's real-world shapes (REAL_8), full outlines counter-clockwise.

@@ -94,7 +94,10 @@ PARK_SUBSTEPS = 100  # blocks away, the world settles
 ARM_SUBSTEPS = 100  # the arm drives to its start
 SETTLE_SUBSTEPS = 200  # blocks placed, physics settles them
 MAX_RESET_TRIES = 1000
-TASK_TRIES = 100  # a task whose target falls outside the bounds is drawn again this often
+# Relative and block-to-block-relative targets must lie strictly inside the reset box: a draw
+# outside it is drawn again, TASK_TRIES times, before the layout is refused (separate: at once).
+TASK_TRIES = 100
+BLOCK2BLOCK_TRIES = 10  # draws for two blocks (block2block) / a block and the target (point2block) >= 0.06 apart
 
 # --- camera ----------------------------------------------------------------------------------
 CAMERA_POSITION = (0.75, 0.0, 0.5)
@@ -164,8 +167,6 @@ SIDE_OFFSETS: dict[str, tuple[float, float]] = {
 }
 
 # --- evaluation protocol ---------------------------------------------------------------------
-# Relative, block-to-block-relative and separate targets must lie strictly inside the reset box.
-BLOCK2BLOCK_TRIES = 10  # pairs drawn for block2block / point2block before the layout is redrawn
 BENCHMARK_FAMILIES = ("block2block", "block2absolutelocation", "block2relativelocation",
                       "block2blockrelativelocation", "separate")
 EXTRA_FAMILIES = ("point2block",)

@@ -134,16 +134,16 @@ class LanguageTableEnv(gym.Env):
         self._drive(list(C.INITIAL_JOINT_POSITIONS))
         pos, orn = p.getLinkState(self._arm, C.ARM_TIP_LINK, computeForwardKinematics=True, physicsClientId=cid)[:2]
         self._effector = add_effector(cid, pos, orn)
-        self._effector_joint = p.createConstraint(self._arm, C.ARM_TIP_LINK, self._effector, -1, p.JOINT_FIXED, [0, 0, 0],
-                                                  [0, 0, 0], [0, 0, 0], physicsClientId=cid)
+        self._effector_joint = p.createConstraint(self._arm, C.ARM_TIP_LINK, self._effector, -1, p.JOINT_FIXED,
+                                                  [0, 0, 0], [0, 0, 0], [0, 0, 0], physicsClientId=cid)
         p.changeConstraint(self._effector_joint, maxForce=C.EFFECTOR_CONSTRAINT_FORCE, physicsClientId=cid)
         self._block_ids = {b: create_block(p, cid, b) for b in self._pool}
         self._park(self._pool)
 
     def _park(self, blocks) -> None:
         for k, b in enumerate(blocks):
-            p.resetBasePositionAndOrientation(self._block_ids[b], [C.PARK_XY[0] + 0.1 * k, C.PARK_XY[1], 0.0], [0, 0, 0, 1],
-                                              physicsClientId=self._client)
+            where = [C.PARK_XY[0] + 0.1 * k, C.PARK_XY[1], 0.0]
+            p.resetBasePositionAndOrientation(self._block_ids[b], where, [0, 0, 0, 1], physicsClientId=self._client)
 
     def _scene(self) -> dict[str, Any]:
         return {"arm": self._arm, "effector": self._effector, "blocks": self._block_ids}
@@ -229,7 +229,8 @@ class LanguageTableEnv(gym.Env):
         """The condition bound to the current state as it is (no bounds or solved test)."""
         s = self.state()
         avoid = neighbours(s, condition.block) if condition.family == "separate" else ()
-        return bind_task(condition, s, generate(self._rng, self.config.style, condition.wording(s.blocks, avoid)), avoid)
+        text = generate(self._rng, self.config.style, condition.wording(s.blocks, avoid))
+        return bind_task(condition, s, text, avoid)
 
     def _fresh_world(self) -> None:
         """A freshly built world, so an episode never depends on the ones before (PyBullet's
@@ -280,8 +281,8 @@ class LanguageTableEnv(gym.Env):
             raise LtdataError(f"could not place {self._n_play} blocks in the reset box")
         yaws = rng.uniform(0.0, 2 * math.pi, self._n_play)
         for b, xy, yaw in zip(self._in_play, placed, yaws):
-            p.resetBasePositionAndOrientation(self._block_ids[b], [*xy, 0.0], p.getQuaternionFromEuler([0, 0, float(yaw)]),
-                                              physicsClientId=self._client)
+            orn = p.getQuaternionFromEuler([0, 0, float(yaw)])
+            p.resetBasePositionAndOrientation(self._block_ids[b], [*xy, 0.0], orn, physicsClientId=self._client)
         self._park([b for b in self._pool if b not in self._in_play])
 
     def _restore_layout(self, layout: Layout) -> None:
@@ -292,7 +293,8 @@ class LanguageTableEnv(gym.Env):
         self._in_play = tuple(layout.blocks)
         self._park([b for b in self._pool if b not in self._in_play])
         for b, pose in zip(layout.blocks, np.asarray(layout.block_pose, float)):
-            p.resetBasePositionAndOrientation(self._block_ids[b], pose[:3].tolist(), pose[3:].tolist(), physicsClientId=cid)
+            p.resetBasePositionAndOrientation(self._block_ids[b], pose[:3].tolist(), pose[3:].tolist(),
+                                              physicsClientId=cid)
         for j, q in zip(self._joints, np.asarray(layout.joints, float)):
             p.resetJointState(self._arm, j, float(q), physicsClientId=cid)
         self._drive([float(q) for q in layout.joints])
@@ -307,7 +309,8 @@ class LanguageTableEnv(gym.Env):
     def layout(self) -> Layout:
         """The world as it is now, for `reset(options={"layout": ...})`."""
         cid = self._client
-        poses = [np.concatenate(p.getBasePositionAndOrientation(self._block_ids[b], physicsClientId=cid)) for b in self._in_play]
+        poses = [np.concatenate(p.getBasePositionAndOrientation(self._block_ids[b], physicsClientId=cid))
+                 for b in self._in_play]
         eff = np.concatenate(p.getBasePositionAndOrientation(self._effector, physicsClientId=cid))
         return Layout(self._in_play, np.array(poses), self._target.copy(), self.joint_positions(), eff)
 
@@ -388,7 +391,8 @@ class LanguageTableEnv(gym.Env):
 
     def joint_positions(self) -> np.ndarray:
         """The arm's measured joint angles (radians), joints 1..ARM_JOINTS."""
-        return np.array([st[0] for st in p.getJointStates(self._arm, self._joints, physicsClientId=self._client)], float)
+        states = p.getJointStates(self._arm, self._joints, physicsClientId=self._client)
+        return np.array([st[0] for st in states], float)
 
     def render(self) -> np.ndarray:
         """A larger frame for videos with the instruction written on it."""

@@ -154,7 +154,8 @@ LOCATION_WORDS = {
 DIRECTION_WORDS = {
     "up": ("up", "upwards"), "down": ("down", "downwards"),
     "left": ("left", "to the left"), "right": ("right", "to the right"),
-    "up_left": ("up and to the left", "diagonally up and left"), "up_right": ("up and to the right", "diagonally up and right"),
+    "up_left": ("up and to the left", "diagonally up and left"),
+    "up_right": ("up and to the right", "diagonally up and right"),
     "down_left": ("down and to the left", "diagonally down and left"),
     "down_right": ("down and to the right", "diagonally down and right"),
 }

@@ -131,7 +131,9 @@ def next_target(task: Task, s: SimState, rate_hz: float, params: PushParams = Pu
         return _toward(target, s.xy(task.block), params.approach_speed / rate_hz)
     block = s.xy(task.block)
     r_block = block_radius(task.block)
-    others = [b for b in s.blocks if b != task.block and not (task.family == "block2block" and b == task.condition.other)]
+    # Obstacles: every other block (block2block's target is where the block goes: not one).
+    goal_block = task.condition.other if task.family == "block2block" else None
+    others = [b for b in s.blocks if b not in (task.block, goal_block)]
     centres = np.array([s.xy(b) for b in others]).reshape(-1, 2)
     r_others = np.array([block_radius(b) for b in others])
     goal = aim_point(task, s)

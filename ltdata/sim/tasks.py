@@ -214,7 +214,8 @@ def _draw(rng: np.random.Generator, family: str, s: SimState) -> Condition:
         if len(blocks) < 2:
             raise LtdataError(f"{family} needs two blocks in play")
         other = pick(b for b in blocks if b != block)
-        return Condition(family, block, other, pick(C.SIDE_OFFSETS) if family == "block2blockrelativelocation" else None)
+        side = pick(C.SIDE_OFFSETS) if family == "block2blockrelativelocation" else None
+        return Condition(family, block, other, side)
     if family == "block2absolutelocation":
         return Condition(family, block, where=pick(C.ABSOLUTE_LOCATIONS))
     if family == "block2relativelocation":
@@ -222,6 +223,13 @@ def _draw(rng: np.random.Generator, family: str, s: SimState) -> Condition:
     if family == "point2block":
         return Condition(family, block)
     raise LtdataError(f"unknown task family {family!r}")
+
+
+def magnitude(cond: Condition) -> float:
+    """block2relativelocation's move: 0.15 m (near) or 0.25 m (far)."""
+    if cond.distance not in C.RELATIVE_MAGNITUDES:
+        raise LtdataError(f"condition {cond.label()}: distance must be one of {', '.join(C.RELATIVE_MAGNITUDES)}")
+    return C.RELATIVE_MAGNITUDES[cond.distance]
 
 
 def _poses_well(cond: Condition, s: SimState) -> bool:
@@ -232,7 +240,7 @@ def _poses_well(cond: Condition, s: SimState) -> bool:
     if cond.family == "point2block":
         return _dist(a, s.target_xy) >= C.BLOCK2BLOCK_START_MIN
     if cond.family == "block2relativelocation":
-        return inside_bounds(a + C.RELATIVE_MAGNITUDES[cond.distance] * np.asarray(C.DIRECTIONS[cond.where]))
+        return inside_bounds(a + magnitude(cond) * np.asarray(C.DIRECTIONS[cond.where]))
     if cond.family == "block2blockrelativelocation":
         return inside_bounds(s.xy(cond.other) + np.asarray(C.SIDE_OFFSETS[cond.where]))
     return True
@@ -252,8 +260,6 @@ def sample_task(rng: np.random.Generator, family: str, s: SimState, condition: C
     blocks = s.blocks
     if condition is not None and (condition.block not in blocks or (condition.other and condition.other not in blocks)):
         raise LtdataError(f"condition {condition.label()} names a block that is not in play ({', '.join(blocks)})")
-    if condition is not None and condition.family == "block2relativelocation" and condition.distance not in C.RELATIVE_MAGNITUDES:
-        raise LtdataError(f"condition {condition.label()}: distance must be one of {', '.join(C.RELATIVE_MAGNITUDES)}")
     avoid: tuple[str, ...] | None = None
     if family == "separate":
         found = _separate_push_block(s)
@@ -293,9 +299,7 @@ def bind_task(cond: Condition, s: SimState, instruction: str, avoid: tuple[str, 
     start = {b: s.xy(b).copy() for b in s.blocks}
     target = None
     if cond.family == "block2relativelocation":
-        if cond.distance not in C.RELATIVE_MAGNITUDES:
-            raise LtdataError(f"condition {cond.label()}: distance must be one of {', '.join(C.RELATIVE_MAGNITUDES)}")
-        target = start[cond.block] + C.RELATIVE_MAGNITUDES[cond.distance] * np.asarray(C.DIRECTIONS[cond.where])
+        target = start[cond.block] + magnitude(cond) * np.asarray(C.DIRECTIONS[cond.where])
     if cond.family == "separate" and avoid is None:
         avoid = neighbours(s, cond.block)
     return Task(cond, instruction, start, target, avoid or ())

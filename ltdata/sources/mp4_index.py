@@ -22,12 +22,20 @@ MP4_SUFFIXES = (".mp4", ".mov", ".m4v")
 _CONTAINERS = {b"moov", b"trak", b"mdia", b"minf", b"stbl", b"edts"}
 
 
+# sample-entry types of the codecs FFmpeg names (others: the caller asks FFmpeg)
+CODECS = {b"avc1": "h264", b"avc3": "h264", b"hvc1": "hevc", b"hev1": "hevc", b"av01": "av1", b"vp09": "vp9",
+          b"mp4v": "mpeg4"}
+
+
 @dataclass(frozen=True)
 class Mp4Track:
     pts: np.ndarray | None  # int64, in sample order (decode order); None when an edit list needs FFmpeg's rules
     timescale: int
     data_end: np.ndarray  # int64 end offset of each sample's data in the file
     file_size: int
+    codec: str | None = None  # FFmpeg's codec name, when the file holds this one track only and its type is known
+    width: int = 0
+    height: int = 0
 
     @property
     def n_samples(self) -> int:
@@ -129,14 +137,17 @@ def read_mp4_track(path: Path) -> Mp4Track | None:
     videos = [t for t in found if isinstance(t, tuple)]
     if len(videos) != 1 or None in found:
         return None
-    stts, ctts, stsz, stsc, offsets, timescale, edit = videos[0]
+    stts, ctts, stsz, stsc, offsets, timescale, edit, entry = videos[0]
     n = int(stsz.size)
     if n == 0 or offsets.size == 0:
         return None
     data_end = _data_end(stsz, stsc, offsets)
     if data_end is None:
         return None
-    return Mp4Track(_pts(stts, ctts, n, timescale, movie_timescale, edit), timescale, data_end, path.stat().st_size)
+    kind, width, height = entry
+    codec = CODECS.get(kind) if len(found) == 1 else None
+    return Mp4Track(_pts(stts, ctts, n, timescale, movie_timescale, edit), timescale, data_end, path.stat().st_size,
+                    codec, width, height)
 
 
 def _data_end(stsz: np.ndarray, stsc: np.ndarray, offsets: np.ndarray) -> np.ndarray | None:
@@ -178,7 +189,8 @@ def _pts(stts: np.ndarray, ctts: np.ndarray | None, n: int, timescale: int, movi
 
 def _track(buf: bytes, start: int, end: int):
     """A video trak's (stts, ctts, stsz, stsc, chunk offsets, timescale, edit (duration, media time) or
-    None); "other" for a trak of another kind; None when it needs a demux."""
+    None, first sample entry (type, width, height)); "other" for a trak of another kind; None when it
+    needs a demux."""
     tables: dict[bytes, int] = {}
 
     def walk(a: int, b: int) -> None:
@@ -222,6 +234,9 @@ def _track(buf: bytes, start: int, end: int):
         offsets = _table(buf, tables[b"stco"], ">u4", 1)[:, 0]
     else:
         return None
-    if timescale <= 0:
+    if timescale <= 0 or b"stsd" not in tables:
         return None
-    return stts, ctts, stsz, stsc, offsets, timescale, edit
+    a = tables[b"stsd"] + 8  # first sample entry: size, type, then a visual entry's fields
+    kind = bytes(buf[a + 4:a + 8])
+    width, height = struct.unpack_from(">HH", buf, a + 32) if a + 36 <= end else (0, 0)
+    return stts, ctts, stsz, stsc, offsets, timescale, edit, (kind, width, height)

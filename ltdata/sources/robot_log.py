@@ -41,7 +41,8 @@ def load_robot_log(spec: RobotLogSpec, cfg: RobotLogConfig, manifest_unit: str |
     required = np.stack([column(table, names[c], spec.path).astype(np.float64) for c in ROBOT_REQUIRED], axis=1)
     finite = np.isfinite(required).all(axis=1) & np.isfinite(raw_time.astype(np.float64))
     rejects = [
-        Reject(STAGE, str(spec.path), f"row {i}", Reason.NON_FINITE.value, "NaN/inf in time or effector/target columns; row dropped")
+        Reject(STAGE, str(spec.path), f"row {i}", Reason.NON_FINITE.value,
+               "NaN/inf in time or effector/target columns; row dropped")
         for i in np.flatnonzero(~finite)
     ]
     rows = np.flatnonzero(finite)  # file row of each kept row
@@ -66,7 +67,8 @@ def load_robot_log(spec: RobotLogSpec, cfg: RobotLogConfig, manifest_unit: str |
     return RobotLog(spec.path, t, required[:, :2], required[:, 2:], extra, unit, rejects)
 
 
-def _ordered_rows(t: np.ndarray, rows: np.ndarray, cfg: RobotLogConfig, path: Path, rejects: list[Reject]) -> np.ndarray:
+def _ordered_rows(t: np.ndarray, rows: np.ndarray, cfg: RobotLogConfig, path: Path,
+                  rejects: list[Reject]) -> np.ndarray:
     """Positions (into `t`) of the rows kept in time order; each dropped row is reported. More than
     `max_unordered_share` of the log out of order is no stray row but a broken clock: a reject."""
     keep = increasing_rows(t)
@@ -83,6 +85,8 @@ def _ordered_rows(t: np.ndarray, rows: np.ndarray, cfg: RobotLogConfig, path: Pa
             f"robot_log.max_unordered_share = {cfg.max_unordered_share:g}; times must strictly increase",
         )
     for i, repeat in zip(dropped.tolist(), repeats.tolist()):
-        reason, why = (Reason.DUPLICATE_TIME, "repeats a kept row's time") if repeat else (Reason.NON_MONOTONIC_TIME, "is out of time order")
-        rejects.append(Reject(STAGE, str(path), f"row {int(rows[i])}", reason.value, f"time {int(t[i])} {why}; row dropped"))
+        reason = Reason.DUPLICATE_TIME if repeat else Reason.NON_MONOTONIC_TIME
+        why = "repeats a kept row's time" if repeat else "is out of time order"
+        rejects.append(Reject(STAGE, str(path), f"row {int(rows[i])}", reason.value,
+                              f"time {int(t[i])} {why}; row dropped"))
     return keep

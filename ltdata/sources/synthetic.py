@@ -63,7 +63,8 @@ class Truth:
     @classmethod
     def load(cls, path: Path) -> Truth:
         d = np.load(path)
-        return cls(float(d["latency_s"]), d["capture_ns"], d["robot_ns"], d["waypoint_t"], d["waypoints"], int(d["epoch_ns"]))
+        return cls(float(d["latency_s"]), d["capture_ns"], d["robot_ns"], d["waypoint_t"], d["waypoints"],
+                   int(d["epoch_ns"]))
 
 
 def _path(wt: np.ndarray, wp: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -84,7 +85,8 @@ def _waypoints(rng: np.random.Generator, duration_s: float, still_share: float) 
             points.append(points[-1])
         else:  # pushes of up to ~0.2 m: peak speeds of a teleoperated arm (~0.1-0.4 m/s)
             step = rng.uniform(-0.2, 0.2, 2)
-            points.append(np.clip(np.asarray(points[-1]) + step, [WORKSPACE_X[0], WORKSPACE_Y[0]], [WORKSPACE_X[1], WORKSPACE_Y[1]]).tolist())
+            low, high = [WORKSPACE_X[0], WORKSPACE_Y[0]], [WORKSPACE_X[1], WORKSPACE_Y[1]]
+            points.append(np.clip(np.asarray(points[-1]) + step, low, high).tolist())
         times.append(t)
     return np.asarray(times), np.asarray(points, dtype=np.float64)
 
@@ -146,13 +148,15 @@ def write_synthetic_episode(raw_dir: str | Path, spec: SyntheticSpec) -> Truth:
         keep &= ~((t_rel >= lo) & (t_rel < hi))
     keep[0] = keep[-1] = True
     capture = capture_all[keep]
-    receive = capture + int(spec.latency_s * 1e9) + np.rint(rng.normal(0, spec.jitter_s * 1e9, capture.size)).astype(np.int64)
+    jitter = np.rint(rng.normal(0, spec.jitter_s * 1e9, capture.size)).astype(np.int64)
+    receive = capture + int(spec.latency_s * 1e9) + jitter
     receive = np.maximum.accumulate(receive)
     receive[1:] = np.maximum(receive[1:], receive[:-1] + 1)
 
     bg = _background(spec.width, spec.height, rng)
     with RawEpisodeWriter(raw_dir, spec.episode_id, robot_id=spec.robot_id, operator="synthetic",
-                          prompts=["follow the waypoints"], extra={"generator": "ltdata.sources.synthetic", "seed": spec.seed}) as writer:
+                          prompts=["follow the waypoints"],
+                          extra={"generator": "ltdata.sources.synthetic", "seed": spec.seed}) as writer:
         for i in range(n_robot):
             writer.add_robot_sample(int(robot_ns[i]), effector[i], target[i], joint_1=float(np.sin(i / 50.0)))
         cam = writer.add_camera("main", spec.width, spec.height, spec.fps, primary=True, bit_rate=spec.bit_rate,
@@ -165,11 +169,13 @@ def write_synthetic_episode(raw_dir: str | Path, spec: SyntheticSpec) -> Truth:
     return truth
 
 
-def generate_corpus(raw_dir: str | Path, n: int, *, seed: int = 0, latency_range: tuple[float, float] = (0.08, 0.08), **kw) -> list[Truth]:
+def generate_corpus(raw_dir: str | Path, n: int, *, seed: int = 0, latency_range: tuple[float, float] = (0.08, 0.08),
+                    **kw) -> list[Truth]:
     """`n` episodes named ep0000.. with latencies drawn uniformly from `latency_range`."""
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n):
         lat = float(rng.uniform(*latency_range))
-        out.append(write_synthetic_episode(raw_dir, SyntheticSpec(episode_id=f"ep{i:04d}", latency_s=lat, seed=seed * 1000 + i, **kw)))
+        spec = SyntheticSpec(episode_id=f"ep{i:04d}", latency_s=lat, seed=seed * 1000 + i, **kw)
+        out.append(write_synthetic_episode(raw_dir, spec))
     return out

@@ -85,11 +85,13 @@ def _read_mcap(path: Path, topic: str) -> pa.Table:
             if len(topics) != 1:
                 raise RejectError(
                     STAGE, str(path), "", Reason.MISSING_COLUMN,
-                    f"MCAP holds topics {topics}; name one with robot_log.mcap_topic (or the manifest's robot_log.topic)",
+                    f"MCAP holds topics {topics}; name one with robot_log.mcap_topic "
+                    "(or the manifest's robot_log.topic)",
                 )
             topic = topics[0]
         elif topics and topic not in topics:
-            raise RejectError(STAGE, str(path), "", Reason.MISSING_COLUMN, f"topic {topic!r} not in MCAP (has {topics})")
+            raise RejectError(STAGE, str(path), "", Reason.MISSING_COLUMN,
+                              f"topic {topic!r} not in MCAP (has {topics})")
         rows: list[dict[str, Any]] = []
         times: list[int] = []
         for schema, channel, message in reader.iter_messages(topics=[topic]):
@@ -98,7 +100,8 @@ def _read_mcap(path: Path, topic: str) -> pa.Table:
             elif channel.message_encoding == "cdr":
                 decoded = next(d for d in decoders).decoder_for("cdr", schema)(message.data)
             else:
-                raise RejectError(STAGE, str(path), f"message {len(rows)}", Reason.UNREADABLE, f"unsupported message encoding {channel.message_encoding!r}")
+                raise RejectError(STAGE, str(path), f"message {len(rows)}", Reason.UNREADABLE,
+                                  f"unsupported message encoding {channel.message_encoding!r}")
             flat: dict[str, Any] = {}
             _flatten("", decoded, flat)
             rows.append(flat)
@@ -113,7 +116,8 @@ def _read_mcap(path: Path, topic: str) -> pa.Table:
 
 def column(table: pa.Table, name: str, path: Path) -> np.ndarray:
     if name not in table.column_names:
-        raise RejectError(STAGE, str(path), "", Reason.MISSING_COLUMN, f"required column {name!r} missing (has {table.column_names})")
+        raise RejectError(STAGE, str(path), "", Reason.MISSING_COLUMN,
+                          f"required column {name!r} missing (has {table.column_names})")
     col = table.column(name)
     if pa.types.is_integer(col.type):
         return col.to_numpy(zero_copy_only=False).astype(np.int64, copy=False)
@@ -146,7 +150,8 @@ def resolve_time_unit(raw: np.ndarray, unit: str, expected_hz: float, path: Path
     if rates is None:
         if unit != "auto":
             return unit
-        raise RejectError(STAGE, str(path), what, Reason.IMPLAUSIBLE_TIME_UNIT, "cannot infer the time unit from fewer than two increasing times")
+        raise RejectError(STAGE, str(path), what, Reason.IMPLAUSIBLE_TIME_UNIT,
+                          "cannot infer the time unit from fewer than two increasing times")
     fits = [u for u, r in rates.items() if expected_hz / AUTO_FACTOR <= r <= expected_hz * AUTO_FACTOR]
     if unit != "auto":
         if expected_hz / DECLARED_FACTOR <= rates[unit] <= expected_hz * DECLARED_FACTOR:
@@ -154,7 +159,8 @@ def resolve_time_unit(raw: np.ndarray, unit: str, expected_hz: float, path: Path
         hint = f"; the times look like {fits[0]} ({rates[fits[0]]:.3g} Hz)" if len(fits) == 1 else ""
         raise RejectError(
             STAGE, str(path), what, Reason.IMPLAUSIBLE_TIME_UNIT,
-            f"declared time unit {unit!r} gives a rate of {rates[unit]:.3g} Hz, expected about {expected_hz:g} Hz{hint}",
+            f"declared time unit {unit!r} gives a rate of {rates[unit]:.3g} Hz, "
+            f"expected about {expected_hz:g} Hz{hint}",
         )
     if len(fits) != 1:
         shown = ", ".join(f"{u}: {r:.3g} Hz" for u, r in rates.items())
@@ -190,7 +196,8 @@ def check_span(t: np.ndarray, expected_hz: float, path: Path, what: str) -> None
         jump_s = (int(t[i + 1]) - int(t[i])) / NS_PER_S
         raise RejectError(
             STAGE, str(path), f"{what} row {i + 1}", Reason.IMPLAUSIBLE_SPAN,
-            f"times span {_duration(span_s)} for {t.size} rows at about {expected_hz:g} Hz ({_duration(t.size / expected_hz)}); "
+            f"times span {_duration(span_s)} for {t.size} rows at about {expected_hz:g} Hz "
+            f"({_duration(t.size / expected_hz)}); "
             f"the largest jump is {_duration(jump_s)} after row {i}",
         )
 

@@ -40,11 +40,15 @@ class VideoInfo:
         return (self.pts.astype(np.float64) * num / den * 1e9).round().astype(np.int64)
 
 
+def _require_file(path: Path) -> None:
+    if not path.exists():
+        raise RejectError(STAGE, str(path), "", Reason.MISSING_FILE, "video file not found")
+
+
 def _open(path: Path):
     import av
 
-    if not path.exists():
-        raise RejectError(STAGE, str(path), "", Reason.MISSING_FILE, "video file not found")
+    _require_file(path)
     try:
         container = av.open(str(path))
     except (av.error.FFmpegError, OSError, UnicodeDecodeError) as exc:
@@ -76,13 +80,16 @@ def _mp4_track(path: Path) -> Mp4Track | None:
     if cut is not None:
         kind, at, end, size = cut
         raise RejectError(STAGE, str(path), f"byte {at}", Reason.CORRUPT_CONTAINER,
-                          f"truncated container: its {kind!r} box at byte {at} runs to byte {end}, the file ends at {size}")
+                          f"truncated container: its {kind!r} box at byte {at} runs to byte {end}, "
+                          f"the file ends at {size}")
     return None
 
 
 def _table_pts(stream, track: Mp4Track | None) -> np.ndarray | None:
     """The tables' PTS when they describe the track exactly as FFmpeg reports it, else None."""
-    if track is None or track.pts is None or stream.time_base != Fraction(1, track.timescale) or stream.frames != track.n_samples:
+    if track is None or track.pts is None:
+        return None
+    if stream.time_base != Fraction(1, track.timescale) or stream.frames != track.n_samples:
         return None
     return track.pts
 
@@ -136,28 +143,38 @@ def _check_complete(path: Path, container, stream, packets: _Packets, declared_c
 
 def probe_video(path: Path) -> VideoInfo:
     """Frame PTS without decoding: from an MP4/MOV's sample tables, else from the demuxed packets
-    checked against what the container declares; container faults become rejects."""
+    checked against what the container declares; container faults become rejects.
+
+    A one-track MP4 whose tables give the PTS and whose codec they name is not even opened with
+    FFmpeg: opening probes the stream (for H.264 with B-frames ~7 ms, half a demux of a minute)."""
+    _require_file(path)
+    track = _mp4_track(path)
+    if track is not None and track.pts is not None and track.codec is not None:
+        return _video_info(path, track.pts, (1, track.timescale), track.width, track.height, track.codec, 0)
     container = _open(path)
     try:
         stream = container.streams.video[0]
-        track = _mp4_track(path)
         arr = _table_pts(stream, track)
         if arr is None:
             packets = _demux(path, container, stream)
             # an MP4's tables were checked above (exactly); other containers by their declared count
             _check_complete(path, container, stream, packets, 0 if track else int(stream.frames or 0))
             arr = packets.pts
-        arr = np.sort(np.asarray(arr, dtype=np.int64))
-        if not arr.size:
-            raise RejectError(STAGE, str(path), "", Reason.NO_FRAMES, "video has zero frames")
-        if np.any(np.diff(arr) == 0):
-            i = int(np.flatnonzero(np.diff(arr) == 0)[0]) + 1
-            raise RejectError(STAGE, str(path), f"frame {i}", Reason.DUPLICATE_TIME, "two frames share one PTS")
         tb = stream.time_base
         ctx = stream.codec_context
-        return VideoInfo(path, arr, (tb.numerator, tb.denominator), ctx.width, ctx.height, ctx.name, stream.index)
+        return _video_info(path, arr, (tb.numerator, tb.denominator), ctx.width, ctx.height, ctx.name, stream.index)
     finally:
         container.close()
+
+
+def _video_info(path: Path, pts, time_base: tuple[int, int], width: int, height: int, codec: str, index: int) -> VideoInfo:
+    arr = np.sort(np.asarray(pts, dtype=np.int64))
+    if not arr.size:
+        raise RejectError(STAGE, str(path), "", Reason.NO_FRAMES, "video has zero frames")
+    if np.any(np.diff(arr) == 0):
+        i = int(np.flatnonzero(np.diff(arr) == 0)[0]) + 1
+        raise RejectError(STAGE, str(path), f"frame {i}", Reason.DUPLICATE_TIME, "two frames share one PTS")
+    return VideoInfo(path, arr, time_base, width, height, codec, index)
 
 
 def iter_grey(path: Path, width: int) -> Iterator[tuple[int, np.ndarray]]:

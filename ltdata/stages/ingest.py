@@ -141,7 +141,8 @@ def _check_clock(cam: CameraSpec, clock: FrameClock, cfg: CameraConfig) -> None:
         raise RejectError(
             STAGE, str(cam.frame_times or cam.path), f"frames {clock.slip_at}-{clock.slip_at + clock.slip_run - 1}",
             Reason.CLOCK_SLIP,
-            f"{clock.slip_run} consecutive frames sit more than {SLIP_SHARE:.0%} of a frame period ({SLIP_SHARE * period_ms:.1f} ms) "
+            f"{clock.slip_run} consecutive frames sit more than {SLIP_SHARE:.0%} of a frame period "
+            f"({SLIP_SHARE * period_ms:.1f} ms) "
             f"off the fitted frame clock on one side (residual std {clock.residual_std_ns / 1e6:.1f} ms): their frame "
             f"numbers cannot be trusted (camera.clock_slip_frames = {cfg.clock_slip_frames})",
         )
@@ -238,7 +239,8 @@ def aggregate_latency(pool: list[tuple[float, float]]) -> tuple[float, float]:
     return mean, stderr
 
 
-def choose_latencies(estimates: list[dict[str, Any]], default_s: float, max_stderr_s: float) -> dict[str, dict[str, LatencyChoice]]:
+def choose_latencies(estimates: list[dict[str, Any]], default_s: float,
+                     max_stderr_s: float) -> dict[str, dict[str, LatencyChoice]]:
     """Per episode and camera: its own estimate when confident; else the aggregate of the confident
     estimates of the same robot and camera when its standard error is at most `max_stderr_s`; else
     the default (method `fallback`). Nothing replaces a confident own estimate, and estimates that
@@ -378,7 +380,8 @@ def _latency_for(cam: CameraSpec, task: SyncTask) -> LatencyChoice:
     if task.latencies is None:
         return LatencyChoice(task.pipeline.camera_latency(), "configured", "camera.latency of the pipeline")
     default = task.pipeline.camera.latency_default_s
-    return task.latencies.get(cam.name, LatencyChoice(default, "fallback", "no estimate (the pre-pass could not read the episode)"))
+    missing = LatencyChoice(default, "fallback", "no estimate (the pre-pass could not read the episode)")
+    return task.latencies.get(cam.name, missing)
 
 
 def _sync(task: SyncTask, raw: RawEpisode, fp: str) -> dict[str, Any]:
@@ -387,7 +390,8 @@ def _sync(task: SyncTask, raw: RawEpisode, fp: str) -> dict[str, Any]:
     rejects = list(ep.rejects)
     cam_period = 1e9 / pipeline.camera.rate_hz
     # 0: two frame periods, so that one dropped frame before a tick is not a gap
-    tol = int(pipeline.sync.frame_tolerance_s * NS_PER_S) if pipeline.sync.frame_tolerance_s > 0 else int(round(2 * cam_period))
+    tol_s = pipeline.sync.frame_tolerance_s
+    tol = int(tol_s * NS_PER_S) if tol_s > 0 else int(round(2 * cam_period))
     latencies = {cam.spec.name: _latency_for(cam.spec, task) for cam in ep.cameras}
     timings = []
     for cam in ep.cameras:
@@ -594,7 +598,8 @@ def ingest(
             if progress:
                 progress("latency", 1, 0.0)
         estimates.sort(key=lambda e: e["episode_id"])
-        chosen = choose_latencies(estimates, pipeline.camera.latency_default_s, pipeline.latency_estimation.max_stderr_s)
+        chosen = choose_latencies(estimates, pipeline.camera.latency_default_s,
+                                  pipeline.latency_estimation.max_stderr_s)
         for est in estimates:
             latencies[est["raw_dir"]] = chosen[est["episode_id"]]
             curves[est["raw_dir"]] = est.get("curves")
@@ -619,7 +624,8 @@ def ingest(
     all_rejects = rejects + [Reject(**r) for k in sorted(records) for r in records[k]["rejects"]]
     _merge(store, ok, all_rejects)
     if stop is not None:
-        raise StrictError(f"--strict{'-ticks' if strict_ticks else ''}: {stop} (the {len(ok)} episode(s) done are in the store)")
+        flag = "--strict-ticks" if strict_ticks else "--strict"
+        raise StrictError(f"{flag}: {stop} (the {len(ok)} episode(s) done are in the store)")
     return IngestReport(
         store=store.root,
         episodes=len(ok),
@@ -630,7 +636,8 @@ def ingest(
         rejects=all_rejects,
         latency_methods=dict(Counter(rec["row"]["latency_method"] for rec in ok)),
         time_units=dict(Counter(rec["time_unit"] for rec in ok)),
-        latencies=[{"episode_id": rec["episode_id"], "camera": cam, **lat} for rec in ok for cam, lat in rec.get("latency", {}).items()],
+        latencies=[{"episode_id": rec["episode_id"], "camera": cam, **lat}
+                   for rec in ok for cam, lat in rec.get("latency", {}).items()],
     )
 
 

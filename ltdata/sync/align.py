@@ -129,7 +129,8 @@ def align(
     n_ticks = ticks.size
     empty = np.zeros(0, np.int64)
     if n_ticks < 2:
-        return Aligned(empty, empty, empty.astype(np.int32), empty.astype(np.int32), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)),
+        return Aligned(empty, empty, empty.astype(np.int32), empty.astype(np.int32), np.zeros((0, 2)), np.zeros((0, 2)),
+                       np.zeros((0, 2)),
                        {k: np.zeros(0) for k in streams.extra}, {c.name: empty for c in streams.cameras},
                        {c.name: empty for c in streams.cameras}, {c.name: empty for c in streams.cameras}, int(n_ticks))
 
@@ -151,7 +152,8 @@ def align(
     dropped: list[Dropped] = []
     for k in np.flatnonzero(~step_ok):
         if not frame_ok[k]:
-            bad = [c.name for c in streams.cameras if not (frames[c.name][k] >= 0 and abs(offsets[c.name][k]) <= frame_tolerance_ns)]
+            bad = [c.name for c in streams.cameras
+                   if not (frames[c.name][k] >= 0 and abs(offsets[c.name][k]) <= frame_tolerance_ns)]
             detail = ", ".join(
                 f"{c}: no frame within {frame_tolerance_ns / 1e6:.1f} ms"
                 + (f" (nearest {offsets[c][k] / 1e6:.1f} ms)" if frames[c][k] >= 0 else "")
@@ -161,7 +163,9 @@ def align(
         else:
             kk = k if not robot_ok[k] else k + 1
             gap = (t_r[j[kk] + 1] - t_r[j[kk]]) / 1e6
-            dropped.append(Dropped(int(k), int(ticks[k]), Reason.ROBOT_GAP, f"robot log gap of {gap:.1f} ms around t={(ticks[kk] - t_r[0]) / 1e9:.3f} s"))
+            at = (ticks[kk] - t_r[0]) / 1e9
+            detail = f"robot log gap of {gap:.1f} ms around t={at:.3f} s"
+            dropped.append(Dropped(int(k), int(ticks[k]), Reason.ROBOT_GAP, detail))
 
     valid = np.flatnonzero(step_ok)
     run_of, breaks = _runs(valid)

@@ -130,28 +130,52 @@ def _resolve_collisions(y: np.ndarray, slots: np.ndarray, a: float, b: float) ->
     return np.maximum.accumulate(slots - order) + order  # strictly increasing, whatever happened
 
 
-def _best_numbering(y: np.ndarray, nearest: np.ndarray, a: float, b: float, left: int | None, right: int | None) -> np.ndarray:
+def _best_numbering(y: np.ndarray, nearest: np.ndarray, a: float, b: float, left: int | None,
+                    right: int | None) -> np.ndarray:
     """Dynamic programme over candidate slots nearest-2..nearest+2 (strictly increasing, above `left`
-    and below `right`), minimizing the squared residuals; the nearest slots where nothing fits."""
-    cand = nearest[:, None] + np.arange(-2, 3)[None, :]
-    cost = ((y[:, None] - (a + b * cand)) / b) ** 2
-    if left is not None:
-        cost[0, cand[0] <= left] = np.inf
-    if right is not None:
-        cost[-1, cand[-1] >= right] = np.inf
-    total = cost[0].copy()
-    back = np.zeros(cand.shape, np.int64)
-    for i in range(1, y.size):
-        step = np.where(cand[i - 1][:, None] < cand[i][None, :], total[:, None], np.inf)
-        back[i] = np.argmin(step, axis=0)
-        total = step[back[i], np.arange(cand.shape[1])] + cost[i]
-    if not np.isfinite(total.min()):
+    and below `right`), minimizing the squared residuals; the nearest slots where nothing fits.
+
+    Candidates are in slot order, so the predecessors a candidate allows form a prefix of the
+    previous frame's candidates: one running minimum per frame. A window is a few dozen frames:
+    plain Python beats numpy on 5-element steps."""
+    ys, ns = y.tolist(), nearest.tolist()
+    inf = float("inf")
+    offsets = range(-2, 3)
+
+    def cost(i: int, slot: int) -> float:
+        if (i == 0 and left is not None and slot <= left) or (i == len(ys) - 1 and right is not None and slot >= right):
+            return inf
+        r = (ys[i] - a - b * slot) / b
+        return r * r
+
+    total = [cost(0, ns[0] + o) for o in offsets]
+    back: list[list[int]] = []
+    for i in range(1, len(ys)):
+        prefix, at, best, best_at = [], [], inf, -1
+        for j, value in enumerate(total):
+            if value < best:
+                best, best_at = value, j
+            prefix.append(best)
+            at.append(best_at)
+        step = ns[i] - ns[i - 1]
+        row, links = [], []
+        for q, o in enumerate(offsets):
+            k = min(4, step + q - 1)  # previous candidates j <= k have a smaller slot
+            if k < 0 or at[k] < 0:
+                row.append(inf)
+                links.append(-1)
+            else:
+                row.append(prefix[k] + cost(i, ns[i] + o))
+                links.append(at[k])
+        total = row
+        back.append(links)
+    j = min(range(5), key=total.__getitem__)
+    if total[j] == inf:
         return nearest
-    pick = np.empty(y.size, np.int64)
-    pick[-1] = int(np.argmin(total))
-    for i in range(y.size - 1, 0, -1):
-        pick[i - 1] = back[i, pick[i]]
-    return cand[np.arange(y.size), pick]
+    pick = [j]
+    for links in reversed(back):
+        pick.append(links[pick[-1]])
+    return nearest + np.asarray(pick[::-1], np.int64) - 2
 
 
 def _robust_line(x: np.ndarray, y: np.ndarray, iterations: int = 4) -> tuple[float, float, np.ndarray]:

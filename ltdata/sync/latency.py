@@ -6,16 +6,17 @@ the midpoint of its two frames' fitted clock times and skipped when it spans a d
 frame received at r shows the scene at r - latency.
 
 Robot side: the measured effector position (never its raw difference: 0.2 mm of sensor noise per
-100 Hz row makes the differentiated speed mostly noise), resampled, smoothed as a position and
-only then differentiated. Two signals predict how much of a top-down view changes: the effector's
-speed (the tool and what it pushes) and the rate at which the segment from the robot base to the
-effector sweeps area, |p x v| (the arm's links, which dominate the picture; positions are in the
-robot base frame). Each is averaged over one frame period, as an energy sample spans one frame
-interval. Fitting energy(m) ~ c0 + c1 speed(m - L) + c2 sweep(m - L) by least squares absorbs how
-large the arm and tool appear; the latency is the lag L of the best fit (largest R^2), searched in
-5 ms steps, then 0.5 ms, then refined parabolically. (Correlating speed alone lets the unmodelled
-share of the picture, e.g. the links moving more in one direction than another, pull the lag by
-5-20 ms within the seconds-long moves; with the sweep term the fit explains ~98 % of the energy.)
+100 Hz row makes the differentiated speed mostly noise; the commanded target, noise-free, leads the
+arm by its lag), resampled, smoothed as a position and only then differentiated. Six signals predict
+how much of the picture changes: the speed, the speed times x and times y (how large the moving
+parts appear where the arm is: a first-order gain map), the rate at which the segment from the robot
+base to the effector sweeps area, |p x v| (the links; positions are in the robot base frame), and
+|vx|, |vy| (links look different moving along and across). Each is averaged over one frame period,
+as an energy sample spans one frame interval. The latency is the lag L for which energy(m) ~ c0 +
+sum_i c_i signal_i(m - L) fits best (largest R^2, least squares), searched in 5 ms steps, then
+0.5 ms, then refined parabolically. (Speed alone misses the picture's geometry: on independent-
+recorder episodes its lag was 9 ms off in the median, 30 ms at worst; the six-signal fit explains
+93-99 % of the energy of real-style, synthetic and simulated episodes.)
 
 Confidence: a delete-one-block jackknife over `blocks` stretches of the episode gives the standard
 error of the lag. Each replicate searches the whole lag range, so a peak that moves when one block
@@ -38,6 +39,7 @@ from ..sources.video import iter_grey
 _GRID_NS = 5_000_000  # robot signals are resampled every 5 ms
 _COARSE_NS, _FINE_NS, _FINE_SPAN_NS = 5_000_000, 500_000, 10_000_000
 _MIN_SAMPLES = 40
+_CHUNK = 128  # frames of motion energy computed at once
 _LOUD = 0.25  # a block whose energy varies less than this share of the mean block variance hardly moves
 
 
@@ -70,22 +72,36 @@ class LatencyEstimate:
         }
 
 
-def motion_energy(video: Path, pts: np.ndarray, clock_ns: np.ndarray, slots: np.ndarray, cfg: LatencyEstimationConfig) -> MotionEnergy:
-    """Decode once at low resolution and compute the motion energy between consecutive frames."""
-    thr = np.int16(cfg.diff_threshold)
+def motion_energy(video: Path, pts: np.ndarray, clock_ns: np.ndarray, slots: np.ndarray,
+                  cfg: LatencyEstimationConfig) -> MotionEnergy:
+    """Decode once at low resolution and compute the motion energy between consecutive frames, a
+    chunk of frames at a time (per-frame numpy calls cost as much as a tenth of the decode)."""
     times, energy = [], []
-    prev = None
-    prev_i = -1
-    for frame_pts, grey in iter_grey(video, cfg.width):
+    grey: list[np.ndarray] = []
+    index: list[int] = []
+
+    def flush() -> None:
+        stack = np.stack(grey).astype(np.int16)
+        changed = np.count_nonzero(np.abs(np.diff(stack, axis=0)) > cfg.diff_threshold, axis=(1, 2)) / stack[0].size
+        i = np.asarray(index)
+        ok = np.diff(slots[i]) == 1  # a difference spanning a dropped frame says nothing
+        times.append(((clock_ns[i[:-1]] + clock_ns[i[1:]]) // 2)[ok])
+        energy.append(changed[ok])
+        del grey[:-1], index[:-1]  # the last frame starts the next chunk
+
+    for frame_pts, image in iter_grey(video, cfg.width):
         i = int(np.searchsorted(pts, frame_pts))
         if i >= pts.size or pts[i] != frame_pts:
             continue
-        cur = grey.astype(np.int16)
-        if prev is not None and slots[i] - slots[prev_i] == 1:
-            energy.append(np.count_nonzero(np.abs(cur - prev) > thr) / cur.size)
-            times.append((int(clock_ns[prev_i]) + int(clock_ns[i])) // 2)
-        prev, prev_i = cur, i
-    return MotionEnergy(np.asarray(times, np.int64), np.asarray(energy, np.float64))
+        grey.append(image.copy())  # a small copy: the view would hold the whole decoded frame
+        index.append(i)
+        if len(grey) > _CHUNK:
+            flush()
+    if len(grey) > 1:
+        flush()
+    if not times:
+        return MotionEnergy(np.zeros(0, np.int64), np.zeros(0))
+    return MotionEnergy(np.concatenate(times).astype(np.int64), np.concatenate(energy).astype(np.float64))
 
 
 def smooth(x: np.ndarray, width: int) -> np.ndarray:
@@ -104,7 +120,8 @@ def robot_signals(t_ns: np.ndarray, effector: np.ndarray, frame_period_s: float,
     times x and y (from the episode's mean), sweep rate |p x v|, |vx| and |vy|; each averaged over a frame."""
     grid = np.arange(int(t_ns[0]), int(t_ns[-1]), _GRID_NS, dtype=np.int64)
     per_s = 1e9 / _GRID_NS
-    pos = np.stack([smooth(np.interp(grid, t_ns, effector[:, k]), round(cfg.position_smooth_s * per_s)) for k in range(2)], 1)
+    box = round(cfg.position_smooth_s * per_s)
+    pos = np.stack([smooth(np.interp(grid, t_ns, effector[:, k]), box) for k in range(2)], 1)
     vel = np.gradient(pos, axis=0) * per_s
     speed = np.hypot(vel[:, 0], vel[:, 1])
     centred = pos - pos.mean(axis=0)
@@ -198,7 +215,7 @@ def estimate_latency(
     m_t, energy = m_t[inside], energy[inside]
     if m_t.size < _MIN_SAMPLES or grid.size < _MIN_SAMPLES:
         return _no_estimate(f"only {m_t.size} frame pairs overlap the robot log")
-    if np.std(energy) == 0 or not np.all(np.std(signals, axis=1) > 0):
+    if np.std(energy) == 0 or not np.any(np.std(signals, axis=1) > 0):
         return _no_estimate("nothing moves")
     starts = np.array([ix[0] for ix in np.array_split(np.arange(m_t.size), cfg.blocks)])
     coarse = np.arange(lo, hi + 1, _COARSE_NS, dtype=np.int64)

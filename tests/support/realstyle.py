@@ -36,7 +36,8 @@ WORKSPACE_X = (0.15, 0.6)
 WORKSPACE_Y = (-0.3, 0.3)
 RECEIVE_COLUMN = "receive_time_ns"
 PIPELINE_OVERRIDES = {
-    "robot_log.columns": {"time": "stamp_ns", "effector_x": "ee_x", "effector_y": "ee_y", "target_x": "cmd_x", "target_y": "cmd_y"},
+    "robot_log.columns": {"time": "stamp_ns", "effector_x": "ee_x", "effector_y": "ee_y", "target_x": "cmd_x",
+                          "target_y": "cmd_y"},
     "robot_log.time_unit": "ns",
     "camera.frame_times.columns": {"receive_time": RECEIVE_COLUMN},
     "camera.time_unit": "ns",
@@ -176,7 +177,8 @@ class _Scene:
         return img
 
 
-def _encode(path: Path, scene: _Scene, xy: np.ndarray, pts: np.ndarray, time_base: Fraction, fps: float, faststart: bool) -> None:
+def _encode(path: Path, scene: _Scene, xy: np.ndarray, pts: np.ndarray, time_base: Fraction, fps: float,
+            faststart: bool) -> None:
     """libx264 with its defaults (B-frames, CRF 23, preset medium): what a recorder gets from FFmpeg."""
     import av
 
@@ -235,7 +237,8 @@ def write_episode(raw_dir: str | Path, spec: RealStyleSpec) -> RealStyleTruth:
     slot = slots_all[keep]
     capture_s = cam_t0 + slot * period + rng.normal(0, spec.capture_jitter_s, slot.size)
     capture_ns = start_ns + np.rint(capture_s * 1e9).astype(np.int64)
-    receive = capture_ns + int(round(spec.latency_s * 1e9)) + np.rint(rng.normal(0, spec.receive_jitter_s * 1e9, slot.size)).astype(np.int64)
+    jitter = np.rint(rng.normal(0, spec.receive_jitter_s * 1e9, slot.size)).astype(np.int64)
+    receive = capture_ns + int(round(spec.latency_s * 1e9)) + jitter
     receive = _increasing(receive)  # frames arrive in order: a late frame holds up the next
     frame_xy = np.stack([np.interp(capture_s, t_sim, true_xy[:, k]) for k in range(2)], 1)
 
@@ -248,8 +251,9 @@ def write_episode(raw_dir: str | Path, spec: RealStyleSpec) -> RealStyleTruth:
     _encode(ep / "cam0.mp4", scene, frame_xy, pts, time_base, spec.fps, spec.faststart)
     camera = {"name": "cam0", "path": "cam0.mp4", "primary": True}
     if spec.frame_table:
-        pq.write_table(pa.table({"frame": pa.array(np.arange(slot.size), pa.int32()), RECEIVE_COLUMN: pa.array(receive, pa.int64())}),
-                       ep / "cam0_timestamps.parquet")
+        table = pa.table({"frame": pa.array(np.arange(slot.size), pa.int32()),
+                          RECEIVE_COLUMN: pa.array(receive, pa.int64())})
+        pq.write_table(table, ep / "cam0_timestamps.parquet")
         camera["frame_times"] = "cam0_timestamps.parquet"
     else:
         camera["start_time"] = int(receive[0])
@@ -279,6 +283,7 @@ def write_corpus(raw_dir: str | Path, n: int, *, seed: int = 0, latency_range: t
         if i % 4 == 2:
             fields["drop_rate"] = 0.0
         robot = robot_ids[i % len(robot_ids)] if robot_ids else f"{prefix}-arm{i:02d}"
-        out.append(write_episode(raw_dir, RealStyleSpec(episode_id=f"{prefix}{i:03d}", latency_s=lat, seed=seed * 1000 + i,
-                                                        robot_id=robot, **fields)))
+        spec = RealStyleSpec(episode_id=f"{prefix}{i:03d}", latency_s=lat, seed=seed * 1000 + i, robot_id=robot,
+                             **fields)
+        out.append(write_episode(raw_dir, spec))
     return out

@@ -330,7 +330,9 @@ function syncTable(s, id) {
   const lat = s.latency || {}, c = s.clock || {}, n = s.counts || {}, m = s.margin_ms;
   const row = (k, v) => `<tr><td>${k}</td><td>${v}</td></tr>`;
   const ms = (v, d) => (1000 * (v || 0)).toFixed(d);
-  const est = lat.estimate_s != null ? ` (estimate ${ms(lat.estimate_s, 1)} &plusmn; ${ms(lat.stderr_s, 1)} ms)` : '';
+  const err = lat.estimate_stderr_s ?? lat.stderr_s;
+  const est = (lat.estimate_s != null ? ` (estimate ${ms(lat.estimate_s, 1)} &plusmn; ${ms(err, 1)} ms)` : '') +
+    (lat.why ? `<div class="others">${esc(lat.why)}</div>` : '');
   let html = '<h3>sync decisions</h3><table>' +
     row('camera', esc(s.camera)) +
     row('latency used', `<b>${(1000 * lat.latency_s).toFixed(1)} ms</b>, source: <b>${esc(lat.method)}</b>${est}`) +
