@@ -59,7 +59,7 @@ def main() -> None:
     fast_sps, fast_frames = run_env("fast", seeds, steps)
     bare_sps, _ = run_env("none", seeds, steps)
     scores = [psnr(a, b) for a, b in zip(base_frames, fast_frames)]
-    n_eval = 4 if args.quick else 24
+    n_eval = 4 if args.quick else 80  # enough episodes that the workers' start-up (a few s) does not dominate
     epm1 = episodes_per_minute(1, n_eval)
     epm2 = episodes_per_minute(2, n_eval)
     per_family = 1 if args.quick else C.DEFAULT_EPISODES

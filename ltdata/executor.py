@@ -155,15 +155,17 @@ def _worker_main(conn: Connection, parent_pid: int) -> None:
         if task is None:
             return
         fn, item = task
-        conn.send(("started", None))
+        # Times are CLOCK_MONOTONIC (one clock for every process on Linux): the parent judges the limit
+        # by when the task really started and ended, however late it reads the pipe.
+        conn.send(("started", time.monotonic()))
         try:
             reply = ("ok", fn(item))
         except BaseException as exc:  # noqa: BLE001 - every failure goes back to the parent
             reply = ("error", _portable(exc, traceback.format_exc()))
         try:
-            conn.send(reply)
+            conn.send((*reply, time.monotonic()))
         except (pickle.PicklingError, TypeError, AttributeError) as exc:
-            conn.send(("error", RuntimeError(f"the result of a task cannot be sent back: {exc}")))
+            conn.send(("error", RuntimeError(f"the result of a task cannot be sent back: {exc}"), time.monotonic()))
 
 
 def _portable(exc: BaseException, tb: str) -> BaseException:
@@ -201,12 +203,15 @@ class _Worker:
         """("ok", result), ("error", exc), ("failed", why), or None while the task runs."""
         while self.conn.poll():
             try:
-                kind, value = self.conn.recv()
+                kind, value, *ended = self.conn.recv()
             except (EOFError, OSError):
                 break  # the worker died; its exit is seen below
-            if kind != "started":
-                return kind, value
-            self.deadline = time.monotonic() + timeout_s if timeout_s > 0 else float("inf")
+            if kind == "started":
+                self.deadline = value + timeout_s if timeout_s > 0 else float("inf")
+                continue
+            if ended and ended[0] > self.deadline:  # finished, but past its limit: as if stopped in time
+                return "failed", f"ran past its limit of {timeout_s:g} s and was stopped"
+            return kind, value
         if not self.proc.is_alive():
             return "failed", f"lost its worker process (exit code {self.proc.exitcode})"
         if time.monotonic() >= self.deadline:

@@ -13,9 +13,9 @@ parts appear where the arm is: a first-order gain map), the rate at which the se
 base to the effector sweeps area, |p x v| (the links; positions are in the robot base frame), and
 |vx|, |vy| (links look different moving along and across). Each is averaged over one frame period,
 as an energy sample spans one frame interval. The latency is the lag L for which energy(m) ~ c0 +
-sum_i c_i signal_i(m - L) fits best (largest R^2, least squares), searched in 5 ms steps, then
-0.5 ms, then refined parabolically. (Speed alone misses the picture's geometry: on independent-
-recorder episodes its lag was 9 ms off in the median, 30 ms at worst; the six-signal fit explains
+sum_i c_i signal_i(m - L) fits best (largest R^2, least squares), searched in 10 ms steps, then
+1 ms, then refined parabolically. (Speed alone misses the picture's geometry: on independent-
+recorder episodes its lag was 5 ms off in the median, 30 ms at worst; the six-signal fit explains
 93-99 % of the energy of real-style, synthetic and simulated episodes.)
 
 Confidence: a delete-one-block jackknife over `blocks` stretches of the episode gives the standard
@@ -36,10 +36,11 @@ import numpy as np
 from ..config import LatencyEstimationConfig
 from ..sources.video import iter_grey
 
-_GRID_NS = 5_000_000  # robot signals are resampled every 5 ms
-_COARSE_NS, _FINE_NS, _FINE_SPAN_NS = 5_000_000, 500_000, 10_000_000
+_GRID_NS = 1_000_000  # robot signals are resampled every 1 ms (lags are whole steps of it)
+_COARSE_NS, _FINE_NS, _FINE_SPAN_NS = 10_000_000, 1_000_000, 12_000_000
 _MIN_SAMPLES = 40
 _CHUNK = 128  # frames of motion energy computed at once
+_STILL_M_S = 1e-6  # an effector never faster than this (m/s) does not move
 _LOUD = 0.25  # a block whose energy varies less than this share of the mean block variance hardly moves
 
 
@@ -75,29 +76,39 @@ class LatencyEstimate:
 def motion_energy(video: Path, pts: np.ndarray, clock_ns: np.ndarray, slots: np.ndarray,
                   cfg: LatencyEstimationConfig) -> MotionEnergy:
     """Decode once at low resolution and compute the motion energy between consecutive frames, a
-    chunk of frames at a time (per-frame numpy calls cost as much as a tenth of the decode)."""
+    chunk of frames at a time into one preallocated buffer (per-frame numpy calls and copies cost as
+    much as a sixth of the decode)."""
     times, energy = [], []
-    grey: list[np.ndarray] = []
-    index: list[int] = []
+    buf: np.ndarray | None = None
+    index = np.zeros(_CHUNK + 1, np.int64)
+    n = 0  # frames in the buffer
 
     def flush() -> None:
-        stack = np.stack(grey).astype(np.int16)
-        changed = np.count_nonzero(np.abs(np.diff(stack, axis=0)) > cfg.diff_threshold, axis=(1, 2)) / stack[0].size
-        i = np.asarray(index)
+        later, earlier = buf[1:n], buf[:n - 1]
+        diff = np.maximum(later, earlier)
+        diff -= np.minimum(later, earlier)  # |later - earlier| in uint8: no widening, no overflow
+        changed = np.count_nonzero(diff > cfg.diff_threshold, axis=(1, 2)) / buf[0].size
+        i = index[:n]
         ok = np.diff(slots[i]) == 1  # a difference spanning a dropped frame says nothing
         times.append(((clock_ns[i[:-1]] + clock_ns[i[1:]]) // 2)[ok])
         energy.append(changed[ok])
-        del grey[:-1], index[:-1]  # the last frame starts the next chunk
 
+    j = -1
     for frame_pts, image in iter_grey(video, cfg.width):
-        i = int(np.searchsorted(pts, frame_pts))
-        if i >= pts.size or pts[i] != frame_pts:
-            continue
-        grey.append(image.copy())  # a small copy: the view would hold the whole decoded frame
-        index.append(i)
-        if len(grey) > _CHUNK:
+        j += 1  # frames come in presentation order: usually the next PTS
+        if j >= pts.size or pts[j] != frame_pts:
+            j = int(np.searchsorted(pts, frame_pts))
+            if j >= pts.size or pts[j] != frame_pts:
+                continue
+        if buf is None:
+            buf = np.empty((_CHUNK + 1, *image.shape), np.uint8)
+        buf[n] = image
+        index[n] = j
+        n += 1
+        if n == _CHUNK + 1:
             flush()
-    if len(grey) > 1:
+            buf[0], index[0], n = buf[n - 1], index[n - 1], 1  # the last frame starts the next chunk
+    if n > 1:
         flush()
     if not times:
         return MotionEnergy(np.zeros(0, np.int64), np.zeros(0))
@@ -110,13 +121,14 @@ def smooth(x: np.ndarray, width: int) -> np.ndarray:
     if width == 1 or x.size <= width:
         return x
     half = width // 2
-    padded = np.concatenate([np.full(half, x[0]), x, np.full(half, x[-1])])
-    return np.convolve(padded, np.ones(width) / width, mode="valid")
+    padded = np.concatenate([np.full(half + 1, x[0]), x, np.full(half, x[-1])])
+    c = np.cumsum(padded)  # a running sum: linear in the length, whatever the width
+    return (c[width:] - c[:-width]) / width
 
 
 def robot_signals(t_ns: np.ndarray, effector: np.ndarray, frame_period_s: float,
                   cfg: LatencyEstimationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """(grid times, (6, n) signals) from measured effector positions on a 5 ms grid: speed, speed
+    """(grid times, (6, n) signals) from measured effector positions on a 1 ms grid: speed, speed
     times x and y (from the episode's mean), sweep rate |p x v|, |vx| and |vy|; each averaged over a frame."""
     grid = np.arange(int(t_ns[0]), int(t_ns[-1]), _GRID_NS, dtype=np.int64)
     per_s = 1e9 / _GRID_NS
@@ -131,12 +143,12 @@ def robot_signals(t_ns: np.ndarray, effector: np.ndarray, frame_period_s: float,
     return grid, np.stack([smooth(x, frame) for x in signals])
 
 
-def _lagged(grid: np.ndarray, signals: np.ndarray, at_ns: np.ndarray) -> np.ndarray:
-    """The robot signals at times `at_ns` (any shape), linearly interpolated on their uniform grid."""
-    x = np.clip((at_ns - grid[0]) / _GRID_NS, 0, grid.size - 1.000001)
-    i = x.astype(np.int64)
-    w = x - i
-    return signals[:, i] * (1 - w) + signals[:, i + 1] * w
+def _lagged(grid: np.ndarray, signals: np.ndarray, m_t: np.ndarray, lags_ns: np.ndarray) -> np.ndarray:
+    """(k, lags, m): the robot signals at m_t - lag, from the nearest 1 ms grid sample. Lags are whole
+    grid steps, so each sample keeps one rounding offset (at most 0.5 ms, uniform) for every lag:
+    the fit curve stays smooth in the lag and unbiased."""
+    base = np.rint((m_t - grid[0]) / _GRID_NS).astype(np.int64)
+    return signals[:, np.clip(base[None, :] - (lags_ns // _GRID_NS)[:, None], 0, grid.size - 1)]
 
 
 @dataclass
@@ -152,14 +164,11 @@ class _Sums:
     @classmethod
     def of(cls, m_t: np.ndarray, energy: np.ndarray, grid: np.ndarray, signals: np.ndarray, lags_ns: np.ndarray,
            starts: np.ndarray) -> _Sums:
-        x = _lagged(grid, signals, m_t[None, :] - lags_ns[:, None])
-        x = np.concatenate([np.ones((1,) + x.shape[1:]), x])  # (k + 1, lags, m)
-        k = x.shape[0]
-        gram = np.empty((lags_ns.size, starts.size, k, k))
-        for i in range(k):
-            for j in range(i, k):
-                gram[:, :, i, j] = gram[:, :, j, i] = np.add.reduceat(x[i] * x[j], starts, axis=1)
-        cross = np.moveaxis(np.add.reduceat(x * energy, starts, axis=2), 0, -1)
+        x = _lagged(grid, signals, m_t, lags_ns)
+        x = np.ascontiguousarray(np.concatenate([np.ones((1,) + x.shape[1:]), x]).transpose(1, 0, 2))  # (lags, k+1, m)
+        ends = np.append(starts[1:], m_t.size)
+        gram = np.stack([x[..., a:b] @ x[..., a:b].transpose(0, 2, 1) for a, b in zip(starts, ends)], axis=1)
+        cross = np.stack([x[..., a:b] @ energy[a:b] for a, b in zip(starts, ends)], axis=1)
         return cls(gram, cross, np.add.reduceat(energy * energy, starts))
 
     def r2(self, leave_out: int | None = None) -> np.ndarray:
@@ -215,8 +224,8 @@ def estimate_latency(
     m_t, energy = m_t[inside], energy[inside]
     if m_t.size < _MIN_SAMPLES or grid.size < _MIN_SAMPLES:
         return _no_estimate(f"only {m_t.size} frame pairs overlap the robot log")
-    if np.std(energy) == 0 or not np.any(np.std(signals, axis=1) > 0):
-        return _no_estimate("nothing moves")
+    if np.std(energy) == 0 or signals[0].max() < _STILL_M_S:
+        return _no_estimate("nothing moves (in the picture or in the robot log)")
     starts = np.array([ix[0] for ix in np.array_split(np.arange(m_t.size), cfg.blocks)])
     coarse = np.arange(lo, hi + 1, _COARSE_NS, dtype=np.int64)
     csums = _Sums.of(m_t, energy, grid, signals, coarse, starts)
