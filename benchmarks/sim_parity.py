@@ -168,10 +168,10 @@ def resets(pub: PublicEnv, n: int) -> dict:
     return out
 
 
-def instruction_sets(pub: PublicEnv) -> dict:
+def instruction_sets(pub: PublicEnv, boards: tuple[str, ...]) -> dict:
     """Per family and board: how much of each side's sentence set the other covers."""
     out = {}
-    for board in ("BLOCK_4", "BLOCK_8"):
+    for board in boards:
         for fam in C.BENCHMARK_FAMILIES + C.EXTRA_FAMILIES:
             public = set()
             for sentences in pub("instructions", family=fam, block_mode=board)["conditions"].values():
@@ -191,6 +191,8 @@ def oracles(python: str, repo: str, episodes: int, public_episodes: int, workers
     for f in report.families:
         out["ltdata"][f.family] = {"successes": f.successes, "episodes": f.episodes}
     chunk = 5
+    if public_episodes < 1:
+        return out
     jobs = [(fam, k, min(chunk, public_episodes - k * chunk)) for fam in C.BENCHMARK_FAMILIES
             for k in range((public_episodes + chunk - 1) // chunk)]
     queue = list(jobs)
@@ -249,9 +251,10 @@ def _oracle_rates(orc: dict) -> dict:
 
 
 def _oracle_ok(rates: dict) -> bool:
-    if "public" not in rates:
-        return False
-    return all(rates["ltdata"][f]["rate"] >= 0.95 and rates["ltdata"][f]["rate"] >= rates["public"][f]["rate"] - 0.10
+    """>= 95 % on every family, and within 10 points of the public oracle where it ran."""
+    public = rates.get("public", {})
+    ours = rates["ltdata"]
+    return all(ours[f]["rate"] >= 0.95 and (f not in public or ours[f]["rate"] >= public[f]["rate"] - 0.10)
                for f in C.BENCHMARK_FAMILIES)
 
 
@@ -317,12 +320,12 @@ def main() -> None:
     ap.add_argument("--public-repo", default=os.environ.get("LT_PUBLIC_REPO"),
                     help="checkout of google-research/language-table")
     ap.add_argument("--public-python", default=os.environ.get("LT_PUBLIC_PYTHON"), help="python of a venv that runs it")
-    ap.add_argument("--quick", action="store_true", help="small counts, for a smoke run (minutes, not one)")
-    ap.add_argument("--layouts", type=int, help="layouts rendered on both sides (default 50; --quick 5)")
-    ap.add_argument("--resets", type=int, help="resets per side (default 300; --quick 15)")
-    ap.add_argument("--episodes", type=int, help="ltdata oracle episodes per family (default 50; --quick 4)")
-    ap.add_argument("--public-episodes", type=int, help="public oracle episodes per family (default 50; --quick 2; "
-                    "the public RRT oracle is slow)")
+    ap.add_argument("--quick", action="store_true", help="a smoke run: tiny counts, BLOCK_8 words, no public oracle")
+    ap.add_argument("--layouts", type=int, help="layouts rendered on both sides (default 50; --quick 3)")
+    ap.add_argument("--resets", type=int, help="resets per side (default 300; --quick 6)")
+    ap.add_argument("--episodes", type=int, help="ltdata oracle episodes per family (default 50; --quick 1)")
+    ap.add_argument("--public-episodes", type=int, help="public oracle episodes per family (default 50; --quick 0; "
+                    "the public RRT oracle takes ~10-80 s an episode)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     repo, python = args.public_repo, args.public_python
@@ -332,7 +335,7 @@ def main() -> None:
               "LT_PUBLIC_PYTHON; docs/sim.md says how to make them): nothing to compare")
         print(json.dumps({"bench": "sim_parity", "public": None, "target": "see docs/sim.md", "met": None}))
         return
-    defaults = (5, 15, 4, 2) if args.quick else (50, 300, 50, 50)
+    defaults = (3, 6, 1, 0) if args.quick else (50, 300, 50, 50)
     for name, value in zip(("layouts", "resets", "episodes", "public_episodes"), defaults):
         if getattr(args, name) is None:
             setattr(args, name, value)
@@ -340,13 +343,14 @@ def main() -> None:
     t0 = time.perf_counter()
     try:
         looks_r = looks(pub, args.layouts)
-        track = tracking(pub, max(2, args.layouts // 5), 30)
+        track = tracking(pub, max(1, args.layouts // 5), 10 if args.quick else 30)
         reset_r = resets(pub, args.resets)
-        words = instruction_sets(pub)
+        words = instruction_sets(pub, ("BLOCK_8",) if args.quick else ("BLOCK_4", "BLOCK_8"))
     finally:
         pub.close()
-    orc = oracles(python, repo, args.episodes, args.public_episodes, args.workers)
+    orc = oracles(python, repo, args.episodes, args.public_episodes, 1 if args.quick else args.workers)
     summary = summarise(looks_r, track, reset_r, words, orc)
+    summary["quick"] = args.quick
     summary["counts"] = {"layouts": args.layouts, "resets_per_side": args.resets, "episodes": args.episodes,
                          "public_episodes": args.public_episodes}
     print(f"\n({time.perf_counter() - t0:.0f} s)")

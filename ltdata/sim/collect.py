@@ -47,7 +47,7 @@ LABELS_DIR = "labels"
 TRUTH_ARRAYS = "truth.npz"
 TRUTH_JSON = "truth.json"
 CAMERA = SIM_RGB  # the camera's name: the simulator's observation key
-COLLECT_VERSION = 1
+COLLECT_VERSION = 2  # 2: the parity simulator (public resets, IK, looks); relative moves carry their distance
 ANNOTATOR = "sim-hindsight"
 MEDIUM_JOINERS = (" and then ", " then ", " and ")
 LABEL_COLUMNS = ("episode_id", "start_frame", "end_frame", "instruction", "annotator", "label_id")
@@ -192,7 +192,9 @@ class CollectTruth:
 
 
 def _condition(d: dict[str, Any]) -> Condition:
-    return Condition(d["family"], d["block"], d.get("other"), d.get("where"), d.get("distance"))
+    # Collections of version 1 name no distance: their relative moves were all near ones.
+    distance = d.get("distance") or ("near" if d["family"] == "block2relativelocation" else None)
+    return Condition(d["family"], d["block"], d.get("other"), d.get("where"), distance)
 
 
 def success_agreement(truth: CollectTruth) -> tuple[int, int]:

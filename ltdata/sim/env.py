@@ -228,6 +228,9 @@ class LanguageTableEnv(gym.Env):
     def _pose(self, condition: Condition) -> Task:
         """The condition bound to the current state as it is (no bounds or solved test)."""
         s = self.state()
+        if condition.block not in s.blocks or (condition.other and condition.other not in s.blocks):
+            raise LtdataError(f"condition {condition.label()} names a block the layout does not hold "
+                              f"({', '.join(s.blocks)})")
         avoid = neighbours(s, condition.block) if condition.family == "separate" else ()
         text = generate(self._rng, self.config.style, condition.wording(s.blocks, avoid))
         return bind_task(condition, s, text, avoid)

@@ -197,9 +197,7 @@ def _separate_push_block(s: SimState) -> tuple[str, tuple[str, ...]] | None:
             best = (float(np.mean(d[i, near])), i)
     if best is None:
         return None
-    i = best[1]
-    order = np.argsort(d[i], kind="stable")
-    return s.blocks[i], tuple(s.blocks[j] for j in order if j != i and d[i, j] < C.SEPARATE_NEIGHBOUR)
+    return s.blocks[best[1]], neighbours(s, s.blocks[best[1]])
 
 
 def _draw(rng: np.random.Generator, family: str, s: SimState) -> Condition:

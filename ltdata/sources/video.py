@@ -146,7 +146,7 @@ def probe_video(path: Path) -> VideoInfo:
     checked against what the container declares; container faults become rejects.
 
     A one-track MP4 whose tables give the PTS and whose codec they name is not even opened with
-    FFmpeg: opening probes the stream (for H.264 with B-frames ~7 ms, half a demux of a minute)."""
+    FFmpeg: opening probes the stream (for H.264 with B-frames ~7 ms, most of a minute's demux)."""
     _require_file(path)
     track = _mp4_track(path)
     if track is not None and track.pts is not None and track.codec is not None:
@@ -167,7 +167,8 @@ def probe_video(path: Path) -> VideoInfo:
         container.close()
 
 
-def _video_info(path: Path, pts, time_base: tuple[int, int], width: int, height: int, codec: str, index: int) -> VideoInfo:
+def _video_info(path: Path, pts, time_base: tuple[int, int], width: int, height: int, codec: str,
+                index: int) -> VideoInfo:
     arr = np.sort(np.asarray(pts, dtype=np.int64))
     if not arr.size:
         raise RejectError(STAGE, str(path), "", Reason.NO_FRAMES, "video has zero frames")
