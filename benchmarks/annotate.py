@@ -34,12 +34,12 @@ from _common import print_table  # noqa: E402
 
 from ltdata.annotate.app import Session, annotate_session, build_app  # noqa: E402
 from ltdata.annotate.catalog import StoreCatalog  # noqa: E402
-from ltdata.annotate.labellog import ANNOTATIONS_DIR, LOG_SUFFIX  # noqa: E402
+from ltdata.annotate.labellog import LOG_SUFFIX  # noqa: E402
 from ltdata.annotate.video import PROXY_GOP  # noqa: E402
 from ltdata.config import Pipeline, apply_overrides  # noqa: E402
 from ltdata.sources.synthetic import SyntheticSpec, write_synthetic_episode  # noqa: E402
 from ltdata.stages.ingest import EPISODE_TABLE_SCHEMA, ingest  # noqa: E402
-from ltdata.store import Store, StoreInfo, atomic_write_parquet  # noqa: E402
+from ltdata.store import ANNOTATIONS_DIR, Store, StoreInfo, atomic_write_parquet  # noqa: E402
 from ltdata.web.server import LocalServer  # noqa: E402
 
 SEEK_TARGET_MS = 100.0

@@ -39,6 +39,7 @@ from ltdata.config import Pipeline, apply_overrides, load_pipeline  # noqa: E402
 from ltdata.sources.synthetic import generate_corpus  # noqa: E402
 from ltdata.stages.ingest import LATENCY_DIR, aggregate_latency, ingest  # noqa: E402
 from ltdata.store import Store  # noqa: E402
+from tests.support.frame_truth import frame_ok, schedule, true_frames  # noqa: E402
 from tests.support.realstyle import PIPELINE_OVERRIDES, write_corpus  # noqa: E402
 
 SHARED_LATENCY_S = 0.08
@@ -135,18 +136,24 @@ def _truth(raw: Path, eid: str) -> dict[str, np.ndarray]:
     return dict(np.load(raw / eid / "truth.npz"))
 
 
-def frame_match(store: Store, c: Corpus, eids: list[str]) -> float:
-    """Share of ticks whose frame is the latest truly captured at or before it (+-1 within 2 ms of a capture)."""
+def frame_match(store: Store, c: Corpus, eids: list[str], judge: str = "truth") -> float:
+    """Share of ticks whose frame is right (tests/support/frame_truth.py): the latest truly captured at or
+    before the tick, one off only across a capture within 2 ms of it. `judge` "oracle": the frames a
+    perfect frame clock with the true latency picks (the truth's jitter-free schedule) instead of the
+    ingest's: the ceiling for any timing from receive times, as the ~1 ms capture jitter about the
+    schedule is in no receive time; "schedule": the ingest's frames, one off also allowed within 2 ms
+    of the scheduled capture: what fails then is the ingest's own error, not the capture jitter."""
     good = total = 0
     for eid in eids:
-        cap = _truth(c.raw, eid)["capture_ns"]
+        truth = _truth(c.raw, eid)
+        cap = truth["capture_ns"]
+        sched = schedule(cap, truth["slot"]) if "slot" in truth else cap  # the synthetic camera keeps its schedule
         steps = store.steps(eid)
         ticks = steps["time_ns"].to_numpy()
-        picked = steps[f"{c.camera}.frame_index"].to_numpy()
-        true_idx = np.searchsorted(cap, ticks, side="right") - 1
-        near = np.abs(cap[np.clip(true_idx, 0, None)] - ticks) < 2_000_000
-        near |= np.abs(cap[np.clip(true_idx + 1, 0, cap.size - 1)] - ticks) < 2_000_000
-        ok = (picked == true_idx) | (near & (np.abs(picked - true_idx) <= 1))
+        picked = true_frames(sched, ticks) if judge == "oracle" else steps[f"{c.camera}.frame_index"].to_numpy()
+        ok = frame_ok(cap, ticks, picked)
+        if judge == "schedule":
+            ok |= frame_ok(cap, ticks, picked, sched)
         good += int(ok.sum())
         total += ok.size
     return good / max(total, 1)
@@ -198,14 +205,16 @@ def figures(c: Corpus, t: dict[str, float], store: Store, workdir: Path) -> tupl
     errs = np.array([abs(r["own_ms"] - r["truth_ms"]) for r in conf]) if conf else np.array([np.nan])
     # calibration: every own estimate with a stated standard error, confident or not
     ratios = [abs(r["own_ms"] - r["truth_ms"]) / r["stderr_ms"] for r in rows if r["stderr_ms"]]
+    confident = [r["episode"] for r in conf]
     f = {
         "ratio_vs_demux": t["plain"] / t["demux"], "ratio_auto_vs_decode": t["auto"] / t["decode"],
         "confident_share": len(conf) / max(len(main), 1), "median_err_ms": float(np.median(errs)),
         "max_err_ms": float(np.max(errs)), "max_err_over_stderr": float(max(ratios, default=np.nan)),
-        "frame_match_confident": frame_match(store, c, [r["episode"] for r in conf]),
+        "frame_match_confident": frame_match(store, c, confident),
+        "frame_match_oracle": frame_match(store, c, confident, judge="oracle"),
+        "frame_match_vs_schedule": frame_match(store, c, confident, judge="schedule"),
         "frame_match_all": frame_match(store, c, [r["episode"] for r in rows]),
-        "frame_match_truth_latency": frame_match(truth_given(c, workdir, [r["episode"] for r in conf]), c,
-                                                 [r["episode"] for r in conf]),
+        "frame_match_truth_latency": frame_match(truth_given(c, workdir, confident), c, confident),
         "slot_errors": sum(slot_errors(store, c, r["episode"]) for r in rows),
         "episodes_per_s_plain": len(rows) / t["plain"],
         "cpu_ratio_vs_demux": t["cpu_plain"] / t["cpu_demux"],
@@ -296,7 +305,7 @@ def main() -> None:
     header = ("figure", "target", *results)
     names = ["ratio_vs_demux", "ratio_auto_vs_decode", "confident_share", "median_err_ms", "max_err_ms",
              "max_err_over_stderr", "aggregate_err_ms", "frame_match_confident", "frame_match_truth_latency",
-             "frame_match_all", "slot_errors",
+             "frame_match_oracle", "frame_match_vs_schedule", "frame_match_all", "slot_errors",
              "episodes_per_s_plain", "cpu_ratio_vs_demux", "cpu_ratio_auto_vs_decode", "demux_s", "plain_s",
              "decode_s", "auto_s"]
     rows = []

@@ -35,7 +35,7 @@ os.environ.setdefault("SVT_LOG", "1")
 from ltdata import schema  # noqa: E402
 from ltdata.config import apply_overrides, load_pipeline  # noqa: E402
 from ltdata.executor import LocalExecutor  # noqa: E402
-from ltdata.formats import lerobot as lr  # noqa: E402
+from ltdata.formats import lerobot as lerobot_fmt  # noqa: E402
 from ltdata.frames import Resize, iter_frames, read_frames  # noqa: E402
 from ltdata.sources.synthetic import generate_corpus  # noqa: E402
 from ltdata.stages.ingest import ingest  # noqa: E402
@@ -95,10 +95,11 @@ def run_floor(store: Store, out: Path) -> int:
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     _, by_src = planned_frames(store)
-    codec, n = lr.VideoCodec(), 0
+    codec, n = lerobot_fmt.VideoCodec(), 0
     for eid, sels in by_src.items():
         frames = decode_needed(store, eid, sels, Resize(320, 180))
-        video = lr.VideoPiece(out / f"{eid}.mp4", 5, 320, 180, codec)  # one encoder per source: the fewest starts
+        # one encoder per source: the fewest starts
+        video = lerobot_fmt.VideoPiece(out / f"{eid}.mp4", 5, 320, 180, codec)
         for p, sel, _ in sels:
             video.start_episode()
             for k in sel:
@@ -138,7 +139,7 @@ def video_bytes(root: Path) -> int:
 
 def dataset_psnr(root: Path, store: Store, episodes: int = 6) -> float:
     """Mean PSNR of published frames against the resized source, over the first episodes."""
-    eps = lr.read_episodes(root).to_pylist()[:episodes]
+    eps = lerobot_fmt.read_episodes(root).to_pylist()[:episodes]
     plan, by_src = planned_frames(store)
     flat = [(p, sel, steps) for sels in by_src.values() for (p, sel, steps) in sels]
     order = {p.key: i for i, p in enumerate(plan)}
@@ -148,10 +149,10 @@ def dataset_psnr(root: Path, store: Store, episodes: int = 6) -> float:
     for row, (p, sel, steps) in zip(eps, flat):
         fi = steps.column(schema.frame_index_col("main")).to_numpy()[sel]
         want = read_frames(store.frame_source(p.source, "main"), store.frames(p.source, "main"), fi, Resize(320, 180))
-        path = root / lr.VIDEO_PATH.format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
+        path = root / lerobot_fmt.VIDEO_PATH.format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
                                            file_index=row[f"videos/{key}/file_index"])
         t0 = row[f"videos/{key}/from_timestamp"]
-        got = list(lr.iter_video_frames(path, [t0 + k / 5 for k in range(row["length"])]))
+        got = list(lerobot_fmt.iter_video_frames(path, [t0 + k / 5 for k in range(row["length"])]))
         for a, b in zip(got, want):
             mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
             vals.append(10 * np.log10(255.0**2 / max(mse, 1e-12)))

@@ -83,7 +83,7 @@ def baseline_builder(spec: rlds.RldsSpec, items: list[tuple[str, int, int]]):
             for item in items:
                 ep = episode(item)
                 n = ep.n_steps
-                flags = rlds.step_flags(n, ep.terminal)
+                flags = rlds.step_flags(n, ep.completed)
                 instr = rlds.instruction_array(ep.instructions[0])
                 steps = []
                 for i in range(n):
@@ -96,7 +96,8 @@ def baseline_builder(spec: rlds.RldsSpec, items: list[tuple[str, int, int]]):
                         schema.RLDS_LANGUAGE: ep.instructions[i], **{k: v[i] for k, v in flags.items()}})
                 meta = {k: {"text": "", "int": 0, "float": 0.0}[kind] for k, kind in rlds.EPISODE_METADATA.items()}
                 meta["episode_id"] = ep.metadata["episode_id"]
-                yield ep.metadata["episode_id"], {"steps": steps, "episode_metadata": meta}
+                yield ep.metadata["episode_id"], {"steps": steps, "episode_metadata": meta,
+                                                  "episode_id": ep.metadata["episode_id"]}
 
     return PlainBuilder
 

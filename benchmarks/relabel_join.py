@@ -36,7 +36,7 @@ from ltdata.config import Pipeline  # noqa: E402
 from ltdata.labels.synthetic import BLOCKS, VERBS  # noqa: E402
 from ltdata.labels.timeline import INDEX_FILE, PIECE_SCHEMA, load_index, pieces, write_episode_timeline, write_index  # noqa: E402
 from ltdata.stages.ingest import EPISODE_TABLE_SCHEMA, RUN_TABLE_SCHEMA  # noqa: E402
-from ltdata.store import FRAME_SCHEMA, Store, StoreInfo, atomic_write_json, atomic_write_parquet  # noqa: E402
+from ltdata.store import FRAME_SCHEMA, EpisodeFiles, Store, StoreInfo, atomic_write_json, atomic_write_parquet  # noqa: E402
 
 PERIOD = 200_000_000  # 5 Hz
 FPS = 30.0
@@ -162,7 +162,7 @@ def index_build_ms(root: Path, n: int, minutes: float) -> tuple[float, float]:
     from_frames = (time.perf_counter() - t) / n * 1e3
     for e in eps:
         d = root / "episodes" / e["episode_id"]
-        write_episode_timeline(d, e["episode_id"], pq.read_table(d / "frames.main.parquet"), e["fingerprint"])
+        write_episode_timeline(EpisodeFiles(d), e["episode_id"], pq.read_table(d / "frames.main.parquet"), e["fingerprint"])
     shutil.rmtree(root / Path(INDEX_FILE).parent)
     t = time.perf_counter()
     load_index(Store(root), pa.Table.from_pylist(eps))

@@ -19,7 +19,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import print_table  # noqa: E402
 
-from ltdata.robot.runner import EventLog, RobotRunner, Session  # noqa: E402
+from ltdata.robot.events import EventLog  # noqa: E402
+from ltdata.robot.runner import RobotRunner  # noqa: E402
+from ltdata.robot.session import Session  # noqa: E402
 from ltdata.robot.sim_arm import SimArm, SimConfig, SimWorld  # noqa: E402
 
 RATE_HZ = 5.0

@@ -4,17 +4,18 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 
 from ltdata.errors import LtdataError
 from ltdata.extras import require_extra
 
-from .common import console, counts_text, out, parse_size, progress_bar, user_errors
+from .common import console, counts_text, out, parse_list, parse_size, progress_bar, user_errors
 
-SIM_ONLY = ("minutes", "episode_minutes", "size", "latency", "jitter", "drop_rate", "labels", "noisy_share", "block_set",
-            "workers", "as_json")
+SIM_ONLY = ("minutes", "episode_minutes", "size", "latency", "jitter", "drop_rate", "labels", "noisy_share",
+            "block_set", "workers", "as_json", "policy", "families", "episodes", "max_steps", "keep_failures")
+ORACLE_ONLY = ("families", "episodes", "max_steps", "keep_failures")
+PLAY_ONLY = ("minutes", "episode_minutes", "labels", "noisy_share")
 
 
 def collect_sim(out_dir: Path, cfg, workers: int, as_json: bool) -> dict:
@@ -45,12 +46,47 @@ def collect_sim(out_dir: Path, cfg, workers: int, as_json: bool) -> dict:
     console.print(
         f"[green]collected[/] {summary['episodes']} episode(s), {summary['sim_minutes']:g} sim min "
         f"(resumed {summary['resumed']}, {wall:.1f} s wall, {100 * summary['render_share']:.0f} % rendering): "
-        f"{summary['behaviours']} behaviours ({counts_text(summary['outcomes'])}), {summary['labels']} labels -> {report.out}",
+        f"{summary['behaviours']} behaviours ({counts_text(summary['outcomes'])}), {summary['labels']} labels "
+        f"-> {report.out}",
         highlight=False)
     if total:
-        console.print(f"success flags agree with the family rules on the stored states: {agree}/{total}", highlight=False)
-    console.print(f"next: ltdata ingest {report.out / RAW_DIR} --out STORE --pipeline language_table_sim --camera-latency auto\n"
+        console.print(f"success flags agree with the family rules on the stored states: {agree}/{total}",
+                      highlight=False)
+    console.print(f"next: ltdata ingest {report.out / RAW_DIR} --out STORE --pipeline language_table_sim "
+                  "--camera-latency auto\n"
                   f"      ltdata relabel-join STORE {report.out / LABELS_DIR}/*.csv", highlight=False)
+    return summary
+
+
+def collect_oracle_sim(out_dir: Path, cfg, workers: int, as_json: bool) -> dict:
+    """Record oracle demonstrations with a progress bar; print and return the summary."""
+    from ltdata.executor import LocalExecutor
+    from ltdata.sim.collect import LABELS_DIR, RAW_DIR
+    from ltdata.sim.oracle_collect import collect_oracle
+
+    plan = cfg.validate().plan()
+    with progress_bar() as bar:
+        task = bar.add_task("oracle demonstrations", total=len(plan), extra="")
+        wins = [0]
+
+        def on_episode(result) -> None:
+            wins[0] += result.success
+            bar.update(task, advance=1, extra=f"{wins[0]} successes")
+
+        report = collect_oracle(out_dir, cfg, executor=LocalExecutor(workers), progress=on_episode)
+    summary = report.summary()
+    if as_json:
+        out.print_json(json.dumps(summary))
+        return summary
+    per = ", ".join(f"{f} {v['successes']}/{v['episodes']}" for f, v in summary["families"].items())
+    console.print(f"[green]collected[/] {summary['episodes']} oracle episode(s) (resumed {summary['resumed']}): "
+                  f"successes {per}; {summary['labels']} labelled"
+                  + ("" if cfg.keep_failures else " (failures kept out of the labels)") + f" -> {report.out}",
+                  highlight=False)
+    console.print(f"next: ltdata ingest {report.out / RAW_DIR} --out STORE --pipeline language_table_sim "
+                  "--camera-latency auto\n"
+                  f"      ltdata relabel-join STORE {report.out / LABELS_DIR}/*.csv\n"
+                  "      ltdata publish STORE --out DATASET && ltdata replay DATASET", highlight=False)
     return summary
 
 
@@ -88,9 +124,15 @@ def collect_command(
     labels: int = typer.Option(24, help="Hindsight labels per episode (half short, half medium horizon)."),
     noisy_share: float = typer.Option(0.1, help="Share of labels with a typo or stray punctuation."),
     block_set: str = typer.Option("BLOCK_8", help="BLOCK_4 | BLOCK_8 | REAL_8 | RANDOM_<k>."),
+    policy: str = typer.Option("play", help="play (scripted play, hindsight labels) | oracle (task-conditioned "
+                               "demonstrations, one label each; the evaluator's seeds)."),
+    families: str = typer.Option("block2block", help="Oracle: comma-separated task families."),
+    episodes: int = typer.Option(10, help="Oracle: episodes per family."),
+    max_steps: int = typer.Option(200, help="Oracle: control steps before an episode counts as failed."),
+    keep_failures: bool = typer.Option(False, "--keep-failures", help="Oracle: label failed episodes too."),
     seed: int = typer.Option(0, help="Everything (layouts, play, camera noise, labels) follows from it."),
     workers: int = typer.Option(1, "--workers", "-j", help="Episodes simulated in parallel."),
-    as_json: Optional[bool] = typer.Option(False, "--json", help="Print the summary as JSON."),
+    as_json: bool | None = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Record raw collect episodes: simulated play with hindsight labels (--sim) or teleoperation (--robot)."""
     if sim == bool(robot):
@@ -103,10 +145,24 @@ def collect_command(
     require_extra("pybullet", "sim", "ltdata collect --sim")
     from ltdata.sim.collect import CollectConfig
 
+    if policy not in ("play", "oracle"):
+        raise LtdataError(f"--policy {policy!r}: choose play or oracle")
+    defaults = {p.name: p.default for p in ctx.command.params}
+    wrong = ORACLE_ONLY if policy == "play" else PLAY_ONLY
+    given = [f"--{name.replace('_', '-')}" for name in wrong if ctx.params[name] != defaults[name]]
+    if given:
+        raise LtdataError(f"{', '.join(given)} do not apply to --policy {policy}")
     w, h = parse_size(size, "--size")
     cfg = CollectConfig(minutes=minutes, episode_minutes=episode_minutes, width=w, height=h, latency_s=latency,
                         jitter_s=jitter, drop_rate=drop_rate, labels_per_episode=labels, noisy_share=noisy_share,
                         block_set=block_set, seed=seed)
+    if policy == "oracle":
+        from ltdata.sim.oracle_collect import OracleCollectConfig
+
+        fams = tuple(parse_list(families))
+        oracle = OracleCollectConfig(fams, episodes, max_steps, keep_failures, recorder=cfg)
+        collect_oracle_sim(out_dir, oracle, workers, bool(as_json))
+        return
     collect_sim(out_dir, cfg, workers, bool(as_json))
 
 

@@ -6,7 +6,8 @@ import errno
 import functools
 import sys
 from collections import Counter
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import typer
 from rich.console import Console
@@ -18,7 +19,9 @@ from rich.table import Table
 from ltdata.config import Override, describe_overrides
 from ltdata.errors import EXIT_FAILURE, LtdataError
 from ltdata.extras import require_extra
+from ltdata.progress import ProgressEvent
 from ltdata.schema import Reject
+from ltdata.store import REJECTS_FILE
 
 # soft wrap by default: a message or path is never broken at the terminal width (it reads and greps whole)
 console = Console(stderr=True, soft_wrap=True)
@@ -114,6 +117,25 @@ def progress_bar() -> Progress:
     )
 
 
+def bar_progress(bar: Progress, labels: dict[str, str]) -> Callable[[ProgressEvent], None]:
+    """A stage's progress callback drawn on `bar`: one task per phase (`labels` names them), counted
+    by `advance` or placed at `done` of `total`; phases that carry data hours show their sum."""
+    tasks: dict[str, Any] = {}
+    hours: Counter[str] = Counter()
+
+    def on_event(event: ProgressEvent) -> None:
+        if event.phase not in tasks:
+            tasks[event.phase] = bar.add_task(labels.get(event.phase, event.phase), total=event.total, extra="")
+        hours[event.phase] += event.hours
+        extra = f"{hours[event.phase]:.2f} h" if hours[event.phase] else ""
+        if event.done is not None:
+            bar.update(tasks[event.phase], completed=event.done, total=event.total, extra=extra)
+        else:
+            bar.update(tasks[event.phase], advance=event.advance, extra=extra)
+
+    return on_event
+
+
 def print_table(table: Table, to: Console = out) -> None:
     """A table at its natural width, never squeezed into a narrow terminal: a cell split over lines reads
     (and greps) badly; a terminal narrower than the table soft-wraps its lines instead."""
@@ -129,7 +151,7 @@ def print_rejects(rejects: list[Reject], limit: int = 8) -> None:
     if not rejects:
         return
     counts = Counter((r.stage, r.reason) for r in rejects)
-    table = Table(title=f"{len(rejects)} reject(s) (full list in the store's rejects.jsonl)")
+    table = Table(title=f"{len(rejects)} reject(s) (full list in the store's {REJECTS_FILE})")
     for col in ("stage", "reason", "count"):
         table.add_column(col)
     for (stage, reason), n in sorted(counts.items()):

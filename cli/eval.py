@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
 
+from ltdata.files import atomic_write_json
 from ltdata.sim import constants as C
-from ltdata.store import atomic_write_json
 
 from .common import console, out, parse_list, print_table, progress_bar, require_policy_extras, user_errors
 
@@ -18,19 +17,22 @@ from .common import console, out, parse_list, print_table, progress_bar, require
 @user_errors
 def eval_command(
     policy: str = typer.Option("oracle", "--policy", help="random | oracle | path to a trained checkpoint."),
-    families: str = typer.Option(",".join(C.BENCHMARK_FAMILIES), help="Comma-separated task families (point2block too)."),
+    families: str = typer.Option(",".join(C.BENCHMARK_FAMILIES),
+                                 help="Comma-separated task families (point2block too)."),
     episodes: int = typer.Option(C.DEFAULT_EPISODES, help="Episodes per family."),
     max_steps: int = typer.Option(C.DEFAULT_MAX_STEPS, help="Control steps before an episode counts as failed."),
     seed: int = typer.Option(0, help="Same seed -> same episodes and numbers, whatever --workers."),
     workers: int = typer.Option(1, "--workers", "-j", help="Episodes run in parallel processes."),
     block_set: str = typer.Option("BLOCK_8", help="BLOCK_4 | BLOCK_8 | REAL_8 | RANDOM_<k>."),
     control_rate: float = typer.Option(C.DEFAULT_CONTROL_RATE_HZ, help="Environment control rate (10 or 5 Hz)."),
-    video_dir: Optional[Path] = typer.Option(None, help="Write MP4s (instruction overlaid) of the first --videos episodes per family here."),
+    video_dir: Path | None = typer.Option(None, help="Write MP4s (instruction overlaid) of the first --videos "
+                                          "episodes per family here."),
     videos: int = typer.Option(1, help="Episodes per family recorded when --video-dir is set."),
     device: str = typer.Option("cpu", help="Device for checkpoint policies."),
-    out_path: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the full report (every episode) as JSON."),
+    out_path: Path | None = typer.Option(None, "--out", "-o", help="Write the full report (every episode) as JSON."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
-    list_conditions: bool = typer.Option(False, "--list-conditions", help="Print the paper's task conditions and exit."),
+    list_conditions: bool = typer.Option(False, "--list-conditions",
+                                         help="Print the paper's task conditions and exit."),
 ) -> None:
     """Evaluate a policy in the simulator: success rate (Wilson 95 % CI) and SPL (bootstrap CI) per family."""
     require_policy_extras("ltdata eval", policy, ["sim"])
@@ -64,7 +66,8 @@ def eval_command(
     if as_json:
         out.print_json(json.dumps({"config": data["config"], "families": data["families"]}))
         return
-    table = Table(title=f"policy {policy} on {block_set}, {episodes} episodes/family, <= {max_steps} steps, seed {seed}")
+    table = Table(title=f"policy {policy} on {block_set}, {episodes} episodes/family, <= {max_steps} steps, "
+                        f"seed {seed}")
     for col in ("family", "success", "95% CI", "SPL", "95% CI", "mean steps"):
         table.add_column(col)
     for f in report.families:

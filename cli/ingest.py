@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -14,25 +13,37 @@ from ltdata.executor import LocalExecutor
 from ltdata.extras import require_extra
 from ltdata.stages.ingest import ingest
 
-from .common import console, counts_text, out, print_overrides, print_rejects, progress_bar, user_errors
+from .common import (
+    bar_progress,
+    console,
+    counts_text,
+    out,
+    print_overrides,
+    print_rejects,
+    progress_bar,
+    user_errors,
+)
 
 
 @user_errors
 def ingest_command(
-    raw_dir: Path = typer.Argument(..., help="Raw episode directory (or a folder of them); with --from rlds, an RLDS dataset."),
+    raw_dir: Path = typer.Argument(
+        ..., help="Raw episode directory (or a folder of them); with --from rlds, an RLDS dataset."),
     out_dir: Path = typer.Option(..., "--out", "-o", help="Store directory to write (created or updated)."),
-    pipeline: str = typer.Option("language_table_real", "--pipeline", "-p", help="Bundled pipeline name or a .toml path."),
-    camera_latency: Optional[str] = typer.Option(None, help="Camera latency in seconds, or 'auto' to estimate it."),
-    control_rate: Optional[float] = typer.Option(None, help="Output control rate (Hz)."),
-    frame_choice: Optional[str] = typer.Option(None, help="latest | nearest frame per tick."),
-    time_unit: Optional[str] = typer.Option(None, help="Time unit of robot log and frame times: s|ms|us|ns|auto."),
+    pipeline: str = typer.Option("language_table_real", "--pipeline", "-p",
+                                 help="Bundled pipeline name or a .toml path."),
+    camera_latency: str | None = typer.Option(None, help="Camera latency in seconds, or 'auto' to estimate it."),
+    control_rate: float | None = typer.Option(None, help="Output control rate (Hz)."),
+    frame_choice: str | None = typer.Option(None, help="latest | nearest frame per tick."),
+    time_unit: str | None = typer.Option(None, help="Time unit of robot log and frame times: s|ms|us|ns|auto."),
     workers: int = typer.Option(1, "--workers", "-j", help="Episodes processed in parallel."),
     strict: bool = typer.Option(False, help="Fail at the first rejected episode (dropped ticks are data, not errors)."),
     strict_ticks: bool = typer.Option(False, help="Fail at the first reject of any kind, dropped ticks included."),
     qa: bool = typer.Option(True, help="Write a sync QA picture per episode."),
     set_: list[str] = typer.Option([], "--set", help="Override any pipeline value: section.key=value."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
-    source: str = typer.Option("raw", "--from", help="raw: ltdata raw episodes | rlds: an RLDS (TFDS) dataset directory."),
+    source: str = typer.Option("raw", "--from",
+                               help="raw: ltdata raw episodes | rlds: an RLDS (TFDS) dataset directory."),
 ) -> None:
     """Validate raw collect episodes and synchronize them into control-rate steps."""
     overrides = gather_overrides(set_, [
@@ -44,27 +55,25 @@ def ingest_command(
     ])
     pipe = apply_overrides(load_pipeline(pipeline), overrides)
     if source == "rlds":
-        _ingest_rlds(raw_dir, out_dir, pipe, strict, as_json, overrides)
+        _ingest_rlds(raw_dir, out_dir, pipe, strict, as_json, overrides, workers)
         return
     if source != "raw":
         raise LtdataError(f"--from {source!r}: choose raw or rlds")
     with progress_bar() as bar:
-        tasks: dict[str, int] = {}
-        hours = [0.0]
-
-        def on_progress(phase: str, n: int, h: float) -> None:
-            if phase not in tasks:
-                label = "estimating latency" if phase == "latency" else "syncing episodes"
-                tasks[phase] = bar.add_task(label, total=None, extra="")
-            hours[0] += h
-            bar.update(tasks[phase], advance=n, extra=f"{hours[0]:.2f} h" if phase == "sync" else "")
-
+        on_progress = bar_progress(bar, {"latency": "estimating latency", "sync": "syncing episodes"})
         report = ingest(raw_dir, out_dir, pipe, executor=LocalExecutor(workers), strict=strict,
                         strict_ticks=strict_ticks, qa_plots=qa, progress=on_progress)
     s = {**report.summary(), "latency": _latencies(report.latencies), "overrides": [o.to_dict() for o in overrides]}
     if as_json:
         out.print_json(json.dumps(s))
         return
+    _print_summary(s, pipe)
+    print_overrides(overrides)
+    print_rejects(report.rejects)
+
+
+def _print_summary(s: dict, pipe: Pipeline) -> None:
+    """The run in a few lines: counts, then the latency of (at most 8) cameras, then every fallback."""
     units = ", ".join(f"{unit} ({n})" for unit, n in s["time_units"].items()) or "none"
     console.print(
         f"[green]ingested[/] {s['episodes']} episode(s), {s['steps']} steps at {pipe.sync.control_rate_hz:g} Hz, "
@@ -80,8 +89,6 @@ def ingest_command(
     for r in (r for r in s["latency"] if r["source"] == "fallback"):
         console.print(f"[yellow]latency_fallback[/] {r['episode_id']}/{r['camera']}: {r['latency_ms']:g} ms, "
                       f"{r['why']}", highlight=False, soft_wrap=True)
-    print_overrides(overrides)
-    print_rejects(report.rejects)
 
 
 def _latencies(chosen: list[dict]) -> list[dict]:
@@ -95,18 +102,15 @@ def _latencies(chosen: list[dict]) -> list[dict]:
 
 
 def _ingest_rlds(rlds_dir: Path, out_dir: Path, pipe: Pipeline, strict: bool, as_json: bool,
-                 overrides: list[Override]) -> None:
+                 overrides: list[Override], workers: int = 1) -> None:
     """`--from rlds`: import an RLDS dataset (frames as encoded-image sources, instructions as segments)."""
     require_extra("tensorflow_datasets", "rlds", "ltdata ingest --from rlds")
     from ltdata.stages.import_rlds import import_rlds
 
     with progress_bar() as bar:
-        task = bar.add_task("importing RLDS episodes", total=None, extra="")
-
-        def on_progress(done: int, total: int) -> None:
-            bar.update(task, completed=done, total=total)
-
-        report = import_rlds(rlds_dir, out_dir, pipe, strict=strict, progress=on_progress)
+        on_progress = bar_progress(bar, {"import": "importing RLDS episodes"})
+        report = import_rlds(rlds_dir, out_dir, pipe, executor=LocalExecutor(workers), strict=strict,
+                             progress=on_progress)
     s = {**report.summary(), "overrides": [o.to_dict() for o in overrides]}
     if as_json:
         out.print_json(json.dumps(s))

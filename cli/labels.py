@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -13,7 +12,16 @@ from ltdata.config import Override, apply_overrides, gather_overrides, parse_pip
 from ltdata.errors import InputError, UsageError
 from ltdata.store import Store
 
-from .common import console, out, print_overrides, print_rejects, print_table, progress_bar, user_errors
+from .common import (
+    bar_progress,
+    console,
+    out,
+    print_overrides,
+    print_rejects,
+    print_table,
+    progress_bar,
+    user_errors,
+)
 
 labels_app = typer.Typer(help="Annotation tools: export tasks to label, import their exports.", no_args_is_help=True)
 
@@ -21,13 +29,14 @@ labels_app = typer.Typer(help="Annotation tools: export tasks to label, import t
 @user_errors
 def relabel_join_command(
     store_dir: Path = typer.Argument(..., help="Store written by `ltdata ingest`."),
-    label_files: list[Path] = typer.Argument(..., help="Label files: .csv/.jsonl/.parquet (native) or .json (Label Studio export)."),
-    time_unit: Optional[str] = typer.Option(None, help="Unit of plain start/end columns: s (video seconds) or frame."),
-    clip_tolerance: Optional[float] = typer.Option(None, help="Seconds a label may overhang the synced steps or video."),
-    min_steps: Optional[int] = typer.Option(None, help="Full control steps a demonstration needs."),
-    gap_policy: Optional[str] = typer.Option(None, help="A label spanning a run gap: split | reject."),
-    nfkc: Optional[bool] = typer.Option(None, "--nfkc/--no-nfkc", help="Unicode NFKC before cleaning."),
-    lowercase: Optional[bool] = typer.Option(None, "--lowercase/--no-lowercase", help="Lowercase instructions."),
+    label_files: list[Path] = typer.Argument(
+        ..., help="Label files: .csv/.jsonl/.parquet (native) or .json (Label Studio export)."),
+    time_unit: str | None = typer.Option(None, help="Unit of plain start/end columns: s (video seconds) or frame."),
+    clip_tolerance: float | None = typer.Option(None, help="Seconds a label may overhang the synced steps or video."),
+    min_steps: int | None = typer.Option(None, help="Full control steps a demonstration needs."),
+    gap_policy: str | None = typer.Option(None, help="A label spanning a run gap: split | reject."),
+    nfkc: bool | None = typer.Option(None, "--nfkc/--no-nfkc", help="Unicode NFKC before cleaning."),
+    lowercase: bool | None = typer.Option(None, "--lowercase/--no-lowercase", help="Lowercase instructions."),
     replace: bool = typer.Option(False, help="Rebuild from these files only (forget earlier batches)."),
     strict: bool = typer.Option(False, help="Fail at the first reject instead of reporting and going on."),
     set_: list[str] = typer.Option([], "--set", help="Override a pipeline value: labels.key=value."),
@@ -47,16 +56,11 @@ def relabel_join_command(
     elsewhere = [o.key for o in overrides if not o.key.startswith("labels.")]
     if elsewhere:
         raise UsageError(f"--set {', '.join(elsewhere)}: relabel-join reads only labels.* settings")
-    config = apply_overrides(parse_pipeline(store.info().pipeline, where=f"{store.root}/store.json"), overrides).labels
+    pipe = apply_overrides(parse_pipeline(store.info().pipeline, where=str(store.info_path)), overrides)
+    config = pipe.labels
     with progress_bar() as bar:
-        tasks: dict[str, int] = {}
-
-        def on_progress(phase: str, n: int) -> None:
-            if phase not in tasks:
-                tasks[phase] = bar.add_task("reading label files" if phase == "read" else "indexing episode timelines", total=None, extra="")
-            bar.update(tasks[phase], advance=n)
-
-        report = relabel_join(store_dir, list(label_files), config, strict=strict, replace=replace, progress=on_progress)
+        on_progress = bar_progress(bar, {"read": "reading label files", "index": "indexing episode timelines"})
+        report = relabel_join(store_dir, list(label_files), pipe, strict=strict, replace=replace, progress=on_progress)
     s = report.summary()
     if as_json:
         out.print_json(json.dumps({**s, "labels_config": dataclasses.asdict(config),
@@ -65,7 +69,7 @@ def relabel_join_command(
         return
     console.print(
         f"[green]joined[/] {s['labels_read']} label(s) from {s['files'] - s['files_skipped']} new/changed file(s) "
-        f"({s['files_skipped']} unchanged) -> {s['segments']} segment(s) in {s['store']}/segments.parquet  "
+        f"({s['files_skipped']} unchanged) -> {s['segments']} segment(s) in {report.segments_path}  "
         f"(merged duplicates {s['merged_duplicates']}, split at gaps {s['split_labels']}, rejects {s['rejects']})",
         highlight=False, soft_wrap=True,
     )
@@ -87,7 +91,7 @@ def _fail_if_nothing_was_read(label_files: list[Path], rejects: list) -> None:
 @user_errors
 def stats_command(
     store_dir: Path = typer.Argument(..., help="Store directory."),
-    png: Optional[Path] = typer.Option(None, help="Histogram picture (default STORE/stats.png)."),
+    png: Path | None = typer.Option(None, help="Histogram picture (default STORE/stats.png)."),
     as_json: bool = typer.Option(False, "--json", help="Print the numbers as JSON."),
 ) -> None:
     """The paper's data table for this store, plus per-annotator counts and length histograms."""
@@ -121,10 +125,11 @@ def stats_command(
 @user_errors
 def export_tasks_command(
     store_dir: Path = typer.Argument(..., help="Store directory."),
-    out_file: Path = typer.Option(Path("label_studio_tasks.json"), "--out", "-o", help="Tasks JSON to import into Label Studio."),
+    out_file: Path = typer.Option(Path("label_studio_tasks.json"), "--out", "-o",
+                                  help="Tasks JSON to import into Label Studio."),
     fmt: str = typer.Option("label-studio", "--format", help="Annotation tool (label-studio)."),
     url_prefix: str = typer.Option("", help="Prefix of each video URL, e.g. '/data/local-files/?d='."),
-    relative_to: Optional[Path] = typer.Option(None, help="Write video paths relative to this folder."),
+    relative_to: Path | None = typer.Option(None, help="Write video paths relative to this folder."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """One annotation task per collect episode (its primary video) plus the labeling config."""
@@ -137,5 +142,5 @@ def export_tasks_command(
     if as_json:
         out.print_json(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in res.items()}))
         return
-    console.print(f"[green]wrote[/] {res['tasks']} task(s) -> {res['out']}; labeling config (frameRate {res['fps']:g}) -> "
-                  f"{res['label_config']}", highlight=False)
+    console.print(f"[green]wrote[/] {res['tasks']} task(s) -> {res['out']}; labeling config "
+                  f"(frameRate {res['fps']:g}) -> {res['label_config']}", highlight=False)

@@ -6,15 +6,16 @@ from pathlib import Path
 
 import typer
 
+from .annotate import annotate_command, view_command
+from .collect import COLLECT_CONTEXT, collect_command
 from .common import console, out, user_errors
 from .eval import eval_command
 from .ingest import ingest_command
-from .train import train_command
-from .publish import merge_command, publish_command, validate_command
 from .labels import labels_app, relabel_join_command, stats_command
-from .annotate import annotate_command, view_command
+from .publish import merge_command, publish_command, validate_command
+from .replay import replay_command
 from .run import run_command
-from .collect import COLLECT_CONTEXT, collect_command
+from .train import train_command
 
 app = typer.Typer(
     name="ltdata",
@@ -22,6 +23,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # Click's plain help: Rich's panels cut option names short on narrow terminals
 )
 
 
@@ -51,6 +53,7 @@ app.command("relabel-join")(relabel_join_command)
 app.command("stats")(stats_command)
 app.command("run")(run_command)
 app.command("collect", context_settings=COLLECT_CONTEXT)(collect_command)
+app.command("replay")(replay_command)
 app.add_typer(labels_app, name="labels")
 app.command("annotate")(annotate_command)
 app.command("view")(view_command)

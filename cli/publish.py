@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -13,17 +12,28 @@ from ltdata.errors import EXIT_FAILURE
 from ltdata.executor import LocalExecutor
 from ltdata.extras import require_extra
 
-from .common import console, counts_text, out, parse_size, print_overrides, print_rejects, progress_bar, user_errors
+from .common import (
+    bar_progress,
+    console,
+    counts_text,
+    out,
+    parse_size,
+    print_overrides,
+    print_rejects,
+    progress_bar,
+    user_errors,
+)
 
 
-def _pipeline_of(store: Path, pipeline: Optional[str]):
+def _pipeline_of(store: Path, pipeline: str | None):
     """The pipeline the store was ingested with, unless one is named."""
     from ltdata.config import parse_pipeline
     from ltdata.store import Store
 
     if pipeline:
         return load_pipeline(pipeline)
-    return parse_pipeline(Store.open(store).info().pipeline, where=f"{store}/store.json pipeline")
+    opened = Store.open(store)
+    return parse_pipeline(opened.info().pipeline, where=f"{opened.info_path} pipeline")
 
 
 @user_errors
@@ -31,15 +41,17 @@ def publish_command(
     store: Path = typer.Argument(..., help="ltdata store (from `ltdata ingest`, with segments from relabel-join)."),
     out_dir: Path = typer.Option(..., "--out", "-o", help="Dataset folder to write."),
     fmt: str = typer.Option("lerobot", "--format", "-f", help="Output format."),
-    format_variant: Optional[str] = typer.Option(None, help="rlds: tfrecord (default) | array_record (TensorFlow-free readers)."),
-    layout: Optional[str] = typer.Option(None, help="segments (one episode per labeled demo) | collect (one per synced run)."),
-    pipeline: Optional[str] = typer.Option(None, "--pipeline", "-p", help="Pipeline name/.toml (default: the store's)."),
-    codec: Optional[str] = typer.Option(None, help="libsvtav1 | h264 | hevc."),
-    crf: Optional[int] = typer.Option(None),
-    gop: Optional[int] = typer.Option(None, "--g", help="Keyframe interval (GOP size)."),
-    preset: Optional[str] = typer.Option(None),
-    image_size: Optional[str] = typer.Option(None, help="WIDTHxHEIGHT of published frames (default: pipeline output)."),
-    validation_share: Optional[float] = typer.Option(None, help="Share of collect episodes in the validation split."),
+    format_variant: str | None = typer.Option(
+        None, help="rlds: tfrecord (default) | array_record (TensorFlow-free readers)."),
+    layout: str | None = typer.Option(
+        None, help="segments (one episode per labeled demo) | collect (one per synced run)."),
+    pipeline: str | None = typer.Option(None, "--pipeline", "-p", help="Pipeline name/.toml (default: the store's)."),
+    codec: str | None = typer.Option(None, help="libsvtav1 | h264 | hevc."),
+    crf: int | None = typer.Option(None),
+    gop: int | None = typer.Option(None, "--g", help="Keyframe interval (GOP size)."),
+    preset: str | None = typer.Option(None),
+    image_size: str | None = typer.Option(None, help="WIDTHxHEIGHT of published frames (default: pipeline output)."),
+    validation_share: float | None = typer.Option(None, help="Share of collect episodes in the validation split."),
     append: bool = typer.Option(False, help="Add the store's new episodes to an existing dataset."),
     workers: int = typer.Option(1, "--workers", "-j", help="Store episodes decoded/encoded in parallel."),
     strict: bool = typer.Option(False, help="Fail at the first reject."),
@@ -62,11 +74,7 @@ def publish_command(
     ])
     pipe = apply_overrides(_pipeline_of(store, pipeline), overrides)
     with progress_bar() as bar:
-        task = bar.add_task("publishing store episodes", total=None, extra="")
-
-        def on_progress(done: int, total: int) -> None:
-            bar.update(task, completed=done, total=total)
-
+        on_progress = bar_progress(bar, {"publish": "publishing store episodes"})
         report = publish(store, out_dir, pipe, fmt=fmt, append=append, executor=LocalExecutor(workers),
                          strict=strict, progress=on_progress)
     s = {**report.summary(), "overrides": [o.to_dict() for o in overrides]}
@@ -82,6 +90,8 @@ def publish_command(
         )
     if not as_json:
         print_overrides(overrides)
+        for warning in report.warnings:
+            console.print(f"[yellow]warning[/] {warning}", highlight=False)
     print_rejects(report.rejects)
 
 

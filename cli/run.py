@@ -22,7 +22,8 @@ def _summary(result) -> None:
     import numpy as np
 
     table = Table(title=f"session {result.session_id}")
-    for col in ("robot", "ticks", "actions", "p50 tick err ms", "p99 tick err ms", "slow", "skipped", "watchdog", "stale"):
+    for col in ("robot", "ticks", "actions", "p50 tick err ms", "p99 tick err ms", "slow", "skipped", "watchdog",
+                "stale"):
         table.add_column(col)
     for name, st in result.stats.items():
         err = np.array(st.tick_error_ns, float) / 1e6
@@ -44,7 +45,8 @@ def _spec(robot, camera, policy, rate, instruction, dry_run, max_speed, latency,
 
 
 ROBOT = typer.Option(..., "--robot", help="[NAME=]sim or [NAME=]xarm:IP; repeat for several robots.")
-CAMERA = typer.Option(["sim"], "--camera", help="sim, realsense[:SERIAL], realsense-bag:PATH or opencv:N; one per robot, in order.")
+CAMERA = typer.Option(["sim"], "--camera",
+                      help="sim, realsense[:SERIAL], realsense-bag:PATH or opencv:N; one per robot, in order.")
 MAX_SPEED = typer.Option(SafetyConfig.max_speed_m_s, "--max-speed", "--max-step",
                          help="Fastest setpoint motion (m/s, > 0); one tick moves at most this / the control rate.")
 PORT = typer.Option(8765, help="Web console port on 127.0.0.1 (0 = any free one); bound before any robot starts.")

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 
@@ -18,21 +19,22 @@ from .common import console, out, parse_list, parse_size, print_overrides, progr
 def train_command(
     dataset: Path = typer.Option(..., "--dataset", "-d", help="A local LeRobot v3.0 dataset directory."),
     out_dir: Path = typer.Option(Path("runs/lava"), "--out", "-o", help="Run directory (checkpoints, metrics, curve)."),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="TOML training config (sections model, loader, text_encoder)."),
-    steps: Optional[int] = typer.Option(None, help="Optimizer steps (a resumed run may extend it)."),
-    batch_size: Optional[int] = typer.Option(None, help="Samples per loader batch."),
-    image_size: Optional[str] = typer.Option(None, help="WIDTHxHEIGHT the policy sees, e.g. 160x90."),
-    text_encoder: Optional[str] = typer.Option(None, help="learned | minilm | clip:DIR (a local CLIP text model)."),
-    workers: Optional[int] = typer.Option(None, "--workers", "-j", help="DataLoader worker processes."),
-    device: Optional[str] = typer.Option(None, help="auto | cpu | cuda."),
-    cache_dir: Optional[str] = typer.Option(None, help="Keep decoded frames here (small datasets)."),
-    log_every: Optional[int] = typer.Option(None, help="Steps between log lines and metrics.jsonl rows."),
-    val_every: Optional[int] = typer.Option(None, help="Steps between validations (0 = only at the end)."),
-    val_batches: Optional[int] = typer.Option(None, help="Batches per validation (0 = the whole validation split)."),
-    wandb: Optional[str] = typer.Option(None, "--wandb", help="Also log to this W&B project (if wandb is installed)."),
-    eval_every: Optional[int] = typer.Option(None, help="Evaluate in the simulator every N steps (0 = never)."),
-    eval_families: Optional[str] = typer.Option(None, help="Comma-separated task families for --eval-every."),
-    eval_episodes: Optional[int] = typer.Option(None, help="Episodes per family for --eval-every."),
+    config: Path | None = typer.Option(None, "--config", "-c",
+                                       help="TOML training config (sections model, loader, text_encoder)."),
+    steps: int | None = typer.Option(None, help="Optimizer steps (a resumed run may extend it)."),
+    batch_size: int | None = typer.Option(None, help="Samples per loader batch."),
+    image_size: str | None = typer.Option(None, help="WIDTHxHEIGHT the policy sees, e.g. 160x90."),
+    text_encoder: str | None = typer.Option(None, help="learned | minilm | clip:DIR (a local CLIP text model)."),
+    workers: int | None = typer.Option(None, "--workers", "-j", help="DataLoader worker processes."),
+    device: str | None = typer.Option(None, help="auto | cpu | cuda."),
+    cache_dir: str | None = typer.Option(None, help="Keep decoded frames here (small datasets)."),
+    log_every: int | None = typer.Option(None, help="Steps between log lines and metrics.jsonl rows."),
+    val_every: int | None = typer.Option(None, help="Steps between validations (0 = only at the end)."),
+    val_batches: int | None = typer.Option(None, help="Batches per validation (0 = the whole validation split)."),
+    wandb: str | None = typer.Option(None, "--wandb", help="Also log to this W&B project (if wandb is installed)."),
+    eval_every: int | None = typer.Option(None, help="Evaluate in the simulator every N steps (0 = never)."),
+    eval_families: str | None = typer.Option(None, help="Comma-separated task families for --eval-every."),
+    eval_episodes: int | None = typer.Option(None, help="Episodes per family for --eval-every."),
     resume: bool = typer.Option(False, help="Continue from OUT/checkpoints/last."),
     set_: list[str] = typer.Option([], "--set", help="Override any training value: key=value or section.key=value."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -57,18 +59,7 @@ def train_command(
         Override("sim_eval.episodes", eval_episodes, "--eval-episodes"),
     ])
     cfg = apply_overrides(load_train_config(config), overrides, where="training config (with overrides)")
-    with progress_bar() as bar:
-        task = bar.add_task("training", total=cfg.steps, extra="")
-
-        def on_step(step: int, total: int, loss: float) -> None:
-            bar.update(task, completed=step, extra=f"loss {loss:.4g}")
-
-        def on_row(row: dict[str, Any]) -> None:
-            if not as_json:
-                console.print(row_line(row, cfg.steps), highlight=False, soft_wrap=True)
-
-        result = train(dataset, out_dir, cfg, resume=resume, on_step=on_step, on_row=on_row,
-                       say=lambda s: console.print(s, highlight=False, soft_wrap=True))
+    result = _run(train, dataset, out_dir, cfg, resume, as_json)
     summary = {"checkpoint": str(result.checkpoint), "steps": result.steps, "train_loss": result.train_loss,
                "val_loss": result.val_loss, "samples_per_s": result.samples_per_s,
                "metrics": str(result.out / "metrics.jsonl"), "overrides": [o.to_dict() for o in overrides]}
@@ -81,6 +72,22 @@ def train_command(
                   f"{result.checkpoint}; metrics {summary['metrics']}; curve {result.out / 'learning_curve.png'}",
                   highlight=False, soft_wrap=True)
     print_overrides(overrides)
+
+
+def _run(train: Callable[..., Any], dataset: Path, out_dir: Path, cfg: Any, resume: bool, as_json: bool) -> Any:
+    """The training run under a progress bar; each metrics row is a log line (not with --json)."""
+    with progress_bar() as bar:
+        task = bar.add_task("training", total=cfg.steps, extra="")
+
+        def on_step(step: int, total: int, loss: float) -> None:
+            bar.update(task, completed=step, extra=f"loss {loss:.4g}")
+
+        def on_row(row: dict[str, Any]) -> None:
+            if not as_json:
+                console.print(row_line(row, cfg.steps), highlight=False, soft_wrap=True)
+
+        return train(dataset, out_dir, cfg, resume=resume, on_step=on_step, on_row=on_row,
+                     say=lambda s: console.print(s, highlight=False, soft_wrap=True))
 
 
 def row_line(row: dict[str, Any], total: int) -> str:

@@ -14,18 +14,19 @@ Image-record sources (imports) decode their JPEG/PNG rows the same way.
 from __future__ import annotations
 
 import io
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator
 
 import numpy as np
 import pyarrow as pa
 
+from . import video
 from .errors import RejectError
-from .schema import Reason
+from .schema import Reason, Stage
 from .store import FrameSource
 
-STAGE = "frames"
+STAGE = Stage.FRAMES
 SEEK_GAP = 48  # frames; a seek + keyframe decode costs about this many sequential decodes
 
 
@@ -78,14 +79,12 @@ def _to_rgb(frame, resize: Resize) -> np.ndarray:
 
 def _iter_video(source: FrameSource, pts: np.ndarray, wanted: np.ndarray, resize: Resize,
                 seek_gap: int) -> Iterator[tuple[int, np.ndarray]]:
-    import av
-
     path = Path(source.path)
     if not path.exists():
         raise RejectError(STAGE, str(path), "", Reason.MISSING_FILE, "source video not found")
     try:
-        container = av.open(str(path))
-    except (av.error.FFmpegError, OSError) as exc:
+        container = video.open_input(path)
+    except (video.FFmpegError, OSError) as exc:
         raise RejectError(STAGE, str(path), "", Reason.CORRUPT_CONTAINER, f"cannot open: {exc}") from None
     by_pts = {int(p): i for i, p in enumerate(pts)}
     try:
@@ -114,7 +113,7 @@ def _iter_video(source: FrameSource, pts: np.ndarray, wanted: np.ndarray, resize
                 else:
                     raise RejectError(STAGE, str(path), f"frame {wanted[k]}", Reason.DECODE_ERROR,
                                       f"video ends before frame {wanted[k]} of {pts.size}")
-            except av.error.FFmpegError as exc:
+            except video.FFmpegError as exc:
                 raise RejectError(STAGE, str(path), f"frame {wanted[k]}", Reason.DECODE_ERROR,
                                   f"cannot decode: {exc}") from None
     finally:
@@ -123,7 +122,6 @@ def _iter_video(source: FrameSource, pts: np.ndarray, wanted: np.ndarray, resize
 
 def _iter_records(source: FrameSource, records: np.ndarray, wanted: np.ndarray,
                   resize: Resize) -> Iterator[tuple[int, np.ndarray]]:
-    import av
     import pyarrow.parquet as pq
     from PIL import Image
 
@@ -139,11 +137,13 @@ def _iter_records(source: FrameSource, records: np.ndarray, wanted: np.ndarray,
         try:
             img = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
         except Exception as exc:  # PIL raises many types for bad bytes
-            raise RejectError(STAGE, str(path), f"record {rec}", Reason.DECODE_ERROR, f"cannot decode image: {exc}") from None
-        yield int(fi), _to_rgb(av.VideoFrame.from_ndarray(img, format="rgb24"), resize)
+            raise RejectError(STAGE, str(path), f"record {rec}", Reason.DECODE_ERROR,
+                              f"cannot decode image: {exc}") from None
+        yield int(fi), _to_rgb(video.rgb_frame(img), resize)
 
 
-def read_frames(source: FrameSource, frame_table: pa.Table, indices: Iterable[int], resize: Resize = Resize()) -> np.ndarray:
+def read_frames(source: FrameSource, frame_table: pa.Table, indices: Iterable[int],
+                resize: Resize = Resize()) -> np.ndarray:
     """(len(indices), H, W, 3) uint8 in the order asked (repeats allowed): for notebooks and tests."""
     idx = np.asarray(list(indices), dtype=np.int64)
     got = dict(iter_frames(source, frame_table, idx, resize))

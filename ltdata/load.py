@@ -22,16 +22,17 @@ import html
 import io
 import sys
 import types
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
 from . import schema
 from .errors import InputError, LtdataError
-from .formats import lerobot as lr
+from .formats import lerobot as lerobot_fmt
 from .frames import Resize, read_frames
 from .store import Store
 
@@ -96,7 +97,8 @@ class Episode:
         """The episode's steps as a DataFrame: frame_index, instruction and one column per vector component."""
         import pandas as pd
 
-        cols: dict[str, Any] = {"episode_index": np.full(self.length, self.index), "frame_index": np.arange(self.length),
+        cols: dict[str, Any] = {"episode_index": np.full(self.length, self.index),
+                                "frame_index": np.arange(self.length),
                                 "instruction": [self.instruction] * self.length}
         for key, values in self.columns.items():
             if values.ndim == 1:
@@ -197,7 +199,7 @@ def load(path: str | Path, *, image_size: tuple[int, int] | None = None) -> Data
     path = Path(path)
     if Store(path).exists():
         return _load_store(Store.open(path), image_size)
-    if lr.is_lerobot_dataset(path):
+    if lerobot_fmt.is_lerobot_dataset(path):
         return _load_lerobot(path)
     raise InputError(f"{path}: neither an ltdata store (store.json) nor a LeRobot v3.0 dataset (meta/info.json)")
 
@@ -210,7 +212,8 @@ def _load_store(store: Store, image_size: tuple[int, int] | None) -> Dataset:
     eps = {r["episode_id"]: r for r in store.episodes().to_pylist()}
     segments = store.segments()
     if segments is not None:
-        items = [(s["episode_id"], s["run"], s["first_step"], s["last_step"], s["instruction"]) for s in segments.to_pylist()]
+        items = [(s["episode_id"], s["run"], s["first_step"], s["last_step"], s["instruction"])
+                 for s in segments.to_pylist()]
     else:
         items = [(r["episode_id"], r["run"], 0, r["n_steps"] - 1, "") for r in store.runs().to_pylist()]
     cameras = list(next(iter(eps.values()))["cameras"]) if eps else []
@@ -235,7 +238,8 @@ def _load_store(store: Store, image_size: tuple[int, int] | None) -> Dataset:
                     return LazyFrames(len(idx), lambda ks: read_frames(src, table, idx[ks], resize), shape)
 
                 frames[cam] = lazy
-            return Episode(i, text, len(sel), cols, {"episode_id": eid, "run": run, "first_step": a, "last_step": b}, frames)
+            where = {"episode_id": eid, "run": run, "first_step": a, "last_step": b}
+            return Episode(i, text, len(sel), cols, where, frames)
 
         return build
 
@@ -259,12 +263,12 @@ def _hwc(feature: dict[str, Any]) -> tuple[int, int, int] | None:
 
 
 def _load_lerobot(root: Path) -> Dataset:
-    info = lr.read_info(root)
-    fps = info["fps"]
-    eps = lr.read_episodes(root).to_pylist()
-    data = lr.read_data(root)
+    reader = lerobot_fmt.DatasetReader(root)
+    fps = reader.fps
+    eps = reader.episodes().to_pylist()
+    data = reader.data()
     order = np.argsort(data.column("index").to_numpy(), kind="stable")
-    feats = info["features"]
+    feats = reader.features
     image_keys = [k for k, v in feats.items() if v["dtype"] in ("video", "image")]
     cameras = [_camera_name(k) for k in image_keys]
     value_keys = [k for k, v in feats.items() if v["dtype"] not in ("video", "image", "string")]
@@ -278,7 +282,7 @@ def _load_lerobot(root: Path) -> Dataset:
                 col = part.column(k)
                 nested = pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type)
                 cols[k] = np.stack(col.to_numpy(zero_copy_only=False)) if nested else col.to_numpy()
-            frames = {cam: _lerobot_frames(root, row, key, feats[key], part, fps) for cam, key in zip(cameras, image_keys)}
+            frames = {cam: _lerobot_frames(reader, row, key, feats[key], part) for cam, key in zip(cameras, image_keys)}
             return Episode(row["episode_index"], row["tasks"][0] if row["tasks"] else "", row["length"], cols,
                            {k: v for k, v in row.items() if not k.startswith("stats/")}, frames)
 
@@ -288,16 +292,16 @@ def _load_lerobot(root: Path) -> Dataset:
                    [r["tasks"][0] if r["tasks"] else "" for r in eps], [int(r["length"]) for r in eps])
 
 
-def _lerobot_frames(root: Path, row: dict[str, Any], key: str, feature: dict[str, Any], part: pa.Table,
-                    fps: float) -> Callable[[], LazyFrames]:
+def _lerobot_frames(reader: lerobot_fmt.DatasetReader, row: dict[str, Any], key: str, feature: dict[str, Any],
+                    part: pa.Table) -> Callable[[], LazyFrames]:
     """Frames of one camera of one episode: video features by timestamp, image features from their bytes."""
     shape = _hwc(feature)
+    root, fps = reader.root, reader.fps
     if feature["dtype"] == "image":
         cells = part.column(key).to_pylist()
         return lambda: LazyFrames(row["length"], lambda ks: np.stack([_decode_image(root, cells[k], key) for k in ks]),
                                   shape)
-    path = root / lr.VIDEO_PATH.format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
-                                       file_index=row[f"videos/{key}/file_index"])
+    path = reader.video_file(key, row)
     t0 = row[f"videos/{key}/from_timestamp"]
     return lambda: LazyFrames(row["length"], lambda ks: np.stack(_frames_at(path, [t0 + k / fps for k in ks])), shape)
 
@@ -317,7 +321,7 @@ def _decode_image(root: Path, cell: Any, key: str) -> np.ndarray:
 def _frames_at(path: Path, times: list[float]) -> list[np.ndarray]:
     """Frames at the given times in any order (decoded in time order, returned as asked)."""
     uniq = sorted(set(times))
-    got = dict(zip(uniq, lr.iter_video_frames(path, uniq)))
+    got = dict(zip(uniq, lerobot_fmt.iter_video_frames(path, uniq)))
     return [got[t] for t in times]
 
 

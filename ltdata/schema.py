@@ -98,7 +98,7 @@ RLDS_IS_FIRST = "is_first"
 RLDS_IS_LAST = "is_last"
 RLDS_IS_TERMINAL = "is_terminal"
 RLDS_EPISODE_METADATA = "episode_metadata"
-RLDS_EPISODE_ID = "episode_id"  # top-level in the public Language-Table datasets; in episode_metadata in ours
+RLDS_EPISODE_ID = "episode_id"  # top-level in the public Language-Table datasets and ours (also in our episode_metadata)
 RLDS_METADATA_EPISODE_ID = "episode_metadata/episode_id"
 
 
@@ -118,6 +118,18 @@ def capture_col(camera: str) -> str:
 
 def offset_col(camera: str) -> str:
     return f"{camera}.offset_ns"
+
+
+class Stage(enum.StrEnum):
+    """The `stage` of a reject record: the CLI command that produced it (hyphenated, as typed)."""
+
+    INGEST = "ingest"
+    INGEST_RLDS = "ingest-rlds"  # ltdata ingest --from rlds
+    RELABEL_JOIN = "relabel-join"
+    PUBLISH = "publish"
+    PUBLISH_RLDS = "publish-rlds"  # the RLDS writer inside publish
+    FRAMES = "frames"
+    ANNOTATE = "annotate"
 
 
 class Reason(str, enum.Enum):

@@ -7,39 +7,61 @@ Layout (documented in docs/store.md)::
     STORE/runs.parquet                    one row per contiguous run of steps
     STORE/rejects.jsonl                   every stage's rejects (stage, file, record, reason, message)
     STORE/segments.parquet                labeled demonstrations (relabel-join)
+    STORE/segments.json                   relabel-join sidecar: text cleaning, options, joined files
+    STORE/segment_labels.parquet          every accepted label piece, before duplicates merge
+    STORE/label_index/timelines.parquet   relabel-join's cache of every primary-camera timeline
+    STORE/latency/<id>.json               cached latency estimates (ingest --camera-latency auto)
+    STORE/ingest_log/<id>.json            per raw episode: ingest's merge record (resume + merge)
+    STORE/annotations/                    ltdata annotate's label logs and seek proxies
     STORE/episodes/<id>/steps.parquet     synced steps
     STORE/episodes/<id>/frames.<camera>.parquet   every source frame of that camera
+    STORE/episodes/<id>/timeline.parquet  the primary camera's timeline pieces (relabel-join reads them)
     STORE/episodes/<id>/episode.json      sources, latency, clock fit, counts, fingerprint
     STORE/episodes/<id>/sync_qa.png       offsets histogram (+ latency cross-correlation)
 
 Every file is written atomically (temp file + rename); an episode directory appears whole or not
-at all, so a crash never leaves a half episode that a re-run would trust.
+at all, so a crash never leaves a half episode that a re-run would trust. `Store` hands out every
+one of these paths: stages ask it, they never spell a file name themselves.
 """
 
 from __future__ import annotations
 
 import functools
-import hashlib
 import inspect
 import json
-import os
 import re
 import shutil
-import tempfile
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, TypeVar
+from typing import Any, TypeVar
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-import xxhash
 
 from . import __version__
-from .errors import InputError, LtdataError, OutputError
+from .errors import InputError, LtdataError
+from .files import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_parquet,
+    ensure_output_dir,
+    fingerprint,
+    hash_file,
+    new_tmp_dir,
+    remove_leftover_dirs,
+    replace_dir,
+)
 from .ids import safe_child
 from .locks import exclusive_lock
 from .schema import REJECT_FIELDS, STORE_FORMAT, STORE_VERSION, Reject
+
+__all__ = ["FRAME_SCHEMA", "SEGMENT_SCHEMA", "EpisodeFiles", "FrameSource", "Store", "StoreInfo", "store_lock",
+           "with_store_lock",
+           # the crash-safe file helpers (ltdata.files), for the stages that write next to the store
+           "atomic_write_bytes", "atomic_write_json", "atomic_write_parquet", "ensure_output_dir", "fingerprint",
+           "hash_file", "new_tmp_dir", "remove_leftover_dirs", "replace_dir"]
 
 STORE_FILE = "store.json"
 EPISODES_FILE = "episodes.parquet"
@@ -47,88 +69,17 @@ RUNS_FILE = "runs.parquet"
 REJECTS_FILE = "rejects.jsonl"
 SEGMENTS_FILE = "segments.parquet"
 SEGMENTS_META_FILE = "segments.json"  # relabel-join sidecar: text cleaning spec, options, joined files
+SEGMENT_LABELS_FILE = "segment_labels.parquet"  # every accepted label piece, before duplicates are merged
+LABEL_INDEX_FILE = "label_index/timelines.parquet"
+LATENCY_DIR = "latency"
+INGEST_LOG_DIR = "ingest_log"
+ANNOTATIONS_DIR = "annotations"
+PROXY_DIR = f"{ANNOTATIONS_DIR}/proxy"
 EPISODE_DIR = "episodes"
 EPISODE_META = "episode.json"
 STEPS_FILE = "steps.parquet"
-
-
-# ---------------------------------------------------------------------------- atomic writes
-
-
-def _tmp_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_path(path)
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
-
-
-def atomic_write_json(path: Path, obj: Any, *, indent: int | None = 2) -> None:
-    """Readable by default; `indent=None` for hot per-episode files (only then json uses its C encoder)."""
-    atomic_write_bytes(path, (json.dumps(obj, indent=indent, sort_keys=True) + "\n").encode())
-
-
-def atomic_write_parquet(path: Path, table: pa.Table, **kwargs: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_path(path)
-    pq.write_table(table, tmp, **kwargs)
-    os.replace(tmp, path)
-
-
-def replace_dir(tmp_dir: Path, final_dir: Path) -> None:
-    """Move a fully written directory into place, replacing an older one."""
-    trash = None
-    if final_dir.exists():
-        trash = final_dir.with_name(f".{final_dir.name}.old-{os.getpid()}")
-        os.replace(final_dir, trash)
-    os.replace(tmp_dir, final_dir)
-    if trash is not None:
-        shutil.rmtree(trash, ignore_errors=True)
-
-
-def new_tmp_dir(parent: Path, name: str) -> Path:
-    """A private temp dir beside its final place; once renamed it is an output, so it gets the mode a
-    plain mkdir would give (mkdtemp's 0700 would hide checkpoints and datasets from group and others)."""
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent))
-    tmp.chmod(0o777 & ~_umask())
-    return tmp
-
-
-@functools.cache
-def _umask() -> int:
-    """The process umask, read once (setting it to read it is not thread-safe, so never again later)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def remove_leftover_dirs(parent: Path) -> None:
-    """Temp and replaced directories (`new_tmp_dir`, `replace_dir`) that a crashed writer left in `parent`."""
-    if parent.is_dir():
-        for p in parent.iterdir():
-            if p.name.startswith(".") and (".tmp-" in p.name or ".old-" in p.name) and p.is_dir():
-                shutil.rmtree(p, ignore_errors=True)
-
-
-def ensure_output_dir(path: str | Path, what: str) -> bool:
-    """Create the output directory `path` (True if this call created it); a clear OutputError if it cannot be."""
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise OutputError(f"{path}: is a file, not a {what} directory; choose another output")
-    try:
-        path.mkdir(parents=True)
-        return True
-    except FileExistsError:
-        if not path.is_dir():
-            raise OutputError(f"{path}: exists and is not a {what} directory; choose another output") from None
-        return False
-    except OSError as exc:
-        raise OutputError(f"{path}: cannot create the {what} directory: {exc.strerror}") from None
+EPISODE_TIMELINE = "timeline.parquet"
+SYNC_QA = "sync_qa.png"
 
 
 @contextmanager
@@ -169,28 +120,6 @@ def with_store_lock(param: str) -> Callable[[F], F]:
         return wrapper  # type: ignore[return-value]
 
     return decorate
-
-
-# ---------------------------------------------------------------------------- fingerprints
-
-
-def hash_file(path: Path, chunk: int = 1 << 22) -> str:
-    """Content hash (xxh3-128: hashing must cost far less than demuxing the same file)."""
-    h = xxhash.xxh3_128()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
-def fingerprint(config: Any, input_hashes: Iterable[str] = ()) -> str:
-    """Hash of (ltdata version, config, input hashes): a change in any of them redoes the work."""
-    h = hashlib.sha256()
-    h.update(__version__.encode())
-    h.update(json.dumps(config, sort_keys=True, default=str).encode())
-    for item in input_hashes:
-        h.update(item.encode())
-    return h.hexdigest()[:32]
 
 
 # ---------------------------------------------------------------------------- frame sources
@@ -276,6 +205,33 @@ SEGMENT_SCHEMA = pa.schema(
 # ---------------------------------------------------------------------------- the store
 
 
+class _Under:
+    """A read-only path attribute: the file or directory `name` under the owner's `root`."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def __get__(self, obj: Any, owner: type | None = None) -> Path:
+        if obj is None:  # looked up on the class (introspection): the descriptor itself
+            return self  # type: ignore[return-value]
+        return obj.root / self.name
+
+
+@dataclass(frozen=True)
+class EpisodeFiles:
+    """The files of one episode directory: the store's own, or the temporary one a stage is writing."""
+
+    root: Path
+    steps = _Under(STEPS_FILE)
+    meta = _Under(EPISODE_META)
+    timeline = _Under(EPISODE_TIMELINE)
+    sync_qa = _Under(SYNC_QA)
+
+    def frames(self, camera: str) -> Path:
+        """`frames.<camera>.parquet`, refused unless the camera name keeps it inside the directory."""
+        return safe_child(self.root, f"frames.{camera}.parquet")
+
+
 @dataclass
 class StoreInfo:
     control_rate_hz: float
@@ -315,7 +271,7 @@ class Store:
                     f"{info.control_rate_hz} Hz episodes (use another --out)"
                 )
         store.root.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(store.root / STORE_FILE, info.to_dict())
+        atomic_write_json(store.info_path, info.to_dict())
         return store
 
     @classmethod
@@ -332,10 +288,10 @@ class Store:
         return store
 
     def exists(self) -> bool:
-        return (self.root / STORE_FILE).is_file()
+        return self.info_path.is_file()
 
     def info(self) -> StoreInfo:
-        d = json.loads((self.root / STORE_FILE).read_text())
+        d = json.loads(self.info_path.read_text())
         return StoreInfo(
             control_rate_hz=d["control_rate_hz"],
             pipeline=d["pipeline"],
@@ -351,15 +307,49 @@ class Store:
 
     # -- paths
 
+    info_path = _Under(STORE_FILE)
+    episodes_dir = _Under(EPISODE_DIR)
+    episodes_path = _Under(EPISODES_FILE)
+    runs_path = _Under(RUNS_FILE)
+    rejects_path = _Under(REJECTS_FILE)
+    segments_path = _Under(SEGMENTS_FILE)
+    segments_meta_path = _Under(SEGMENTS_META_FILE)
+    segment_labels_path = _Under(SEGMENT_LABELS_FILE)
+    label_index_path = _Under(LABEL_INDEX_FILE)
+    annotations_dir = _Under(ANNOTATIONS_DIR)
+    proxy_dir = _Under(PROXY_DIR)
+
+    def latency_cache_path(self, episode_id: str) -> Path:
+        return safe_child(self.root / LATENCY_DIR, f"{episode_id}.json")
+
+    def ingest_log_path(self, key: str) -> Path:
+        return safe_child(self.root / INGEST_LOG_DIR, f"{key}.json")
+
     def episode_dir(self, episode_id: str) -> Path:
         """`episodes/<id>`, refused (LtdataError) unless it resolves inside the store."""
-        return safe_child(self.root / EPISODE_DIR, episode_id)
+        return safe_child(self.episodes_dir, episode_id)
+
+    def episode_files(self, episode_id: str) -> EpisodeFiles:
+        return EpisodeFiles(self.episode_dir(episode_id))
 
     def steps_path(self, episode_id: str) -> Path:
-        return self.episode_dir(episode_id) / STEPS_FILE
+        return self.episode_files(episode_id).steps
 
     def frames_path(self, episode_id: str, camera: str) -> Path:
-        return safe_child(self.episode_dir(episode_id), f"frames.{camera}.parquet")
+        return self.episode_files(episode_id).frames(camera)
+
+    @contextmanager
+    def write_episode(self, episode_id: str) -> Iterator[EpisodeFiles]:
+        """The files of a new episode directory, written under a temporary name; it replaces the
+        episode's directory whole when the block ends, and is removed if the block raises."""
+        final = self.episode_dir(episode_id)
+        tmp = new_tmp_dir(final.parent, episode_id)
+        try:
+            yield EpisodeFiles(tmp)
+            replace_dir(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
 
     def discard_episode(self, episode_id: str, *, leftovers: bool = False) -> None:
         """Remove an episode's directory; with `leftovers`, also what a killed writer of it left there
@@ -378,22 +368,21 @@ class Store:
     # -- consolidated tables
 
     def episodes(self) -> pa.Table:
-        return self._read_table(EPISODES_FILE)
+        return self._read_table(self.episodes_path)
 
     def runs(self) -> pa.Table:
-        return self._read_table(RUNS_FILE)
+        return self._read_table(self.runs_path)
 
     def segments(self) -> pa.Table | None:
-        path = self.root / SEGMENTS_FILE
+        path = self.segments_path
         return pq.ParquetFile(path).read() if path.exists() else None
 
     def text_cleaning(self) -> dict[str, Any] | None:
         """The instruction cleaning relabel-join applied (``segments.json``), for trainers to record."""
-        path = self.root / SEGMENTS_META_FILE
+        path = self.segments_meta_path
         return json.loads(path.read_text()).get("text_cleaning") if path.exists() else None
 
-    def _read_table(self, name: str) -> pa.Table:
-        path = self.root / name
+    def _read_table(self, path: Path) -> pa.Table:
         if not path.exists():
             raise InputError(f"{path}: missing; the store is incomplete (re-run `ltdata ingest`)")
         return pq.ParquetFile(path).read()  # read_table would pull in pyarrow.dataset + pandas
@@ -404,7 +393,7 @@ class Store:
     # -- per-episode data
 
     def episode_meta(self, episode_id: str) -> dict[str, Any]:
-        path = self.episode_dir(episode_id) / EPISODE_META
+        path = self.episode_files(episode_id).meta
         if not path.exists():
             raise InputError(f"{path}: episode {episode_id!r} is not in the store")
         return json.loads(path.read_text())
@@ -425,7 +414,7 @@ class Store:
     # -- rejects
 
     def rejects(self, stage: str | None = None) -> list[Reject]:
-        path = self.root / REJECTS_FILE
+        path = self.rejects_path
         if not path.exists():
             return []
         out = [Reject(**json.loads(line)) for line in path.read_text().splitlines() if line.strip()]
@@ -436,4 +425,4 @@ class Store:
         kept = [r for r in self.rejects() if r.stage != stage]
         rows = kept + list(rejects)
         text = "".join(json.dumps({k: getattr(r, k) for k in REJECT_FIELDS}) + "\n" for r in rows)
-        atomic_write_bytes(self.root / REJECTS_FILE, text.encode())
+        atomic_write_bytes(self.rejects_path, text.encode())

@@ -43,10 +43,9 @@ fi
 
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/pip install -q --upgrade pip
-.venv/bin/pip install -q -r requirements/dev.txt
-# lerobot 0.4.4 pins torch<2.11; its real needs are in requirements/dev.txt.
-.venv/bin/pip install -q --no-deps lerobot==0.4.4
+.venv/bin/pip install -q -r requirements/dev.txt  # lerobot 0.4.4 and all its requirements, in range
 .venv/bin/pip install -q --no-deps -e .
+.venv/bin/pip check  # every installed package's requirements met: a failure here fails the install (and CI)
 echo "ltdata installed in .venv ($(.venv/bin/python --version))"
 
 if [ "$WITH_TESTS" = 1 ]; then
@@ -64,6 +63,7 @@ if [ "$WITH_TESTS" = 1 ]; then
     [ -x .venv-lerobot-newest/bin/python ] || "$PY312" -m venv .venv-lerobot-newest
     .venv-lerobot-newest/bin/pip install -q --upgrade pip
     .venv-lerobot-newest/bin/pip install -q -r requirements/lerobot-newest.txt
+    .venv-lerobot-newest/bin/pip check
     echo "newest stock LeRobot in .venv-lerobot-newest ($(.venv-lerobot-newest/bin/python --version))"
   else
     echo "warning: no Python 3.12: the newest-LeRobot interop tests will be skipped" >&2

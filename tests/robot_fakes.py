@@ -11,8 +11,10 @@ import time
 import numpy as np
 
 from ltdata.robot.cameras import FrameHub
-from ltdata.robot.runner import EventLog, RobotRunner, Session
+from ltdata.robot.events import EventLog
+from ltdata.robot.runner import RobotRunner
 from ltdata.robot.safety import SafetyConfig
+from ltdata.robot.session import Session
 from ltdata.robot.xarm import XArm, XArmConfig
 
 NOT_CONNECTED, NOT_READY, HAS_ERROR = -1, -2, 1  # APIState / UxbusState return codes

@@ -20,7 +20,7 @@ import pytest
 from ltdata.annotate.app import annotate_session, build_app, view_session
 from ltdata.annotate.labellog import LabelLog
 from ltdata.config import parse_pipeline
-from ltdata.formats import lerobot as lr
+from ltdata.formats import lerobot as lerobot_fmt
 from ltdata.sources.synthetic import SyntheticSpec, write_synthetic_episode
 from ltdata.stages.ingest import ingest
 from ltdata.stages.publish import publish
@@ -29,10 +29,8 @@ from ltdata.store import Store
 from ltdata.web.server import LocalServer
 
 from .conftest import small_pipeline
+from .support.browser import debian_chromium
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync"]
 VIEWPORT = {"width": 1400, "height": 820}
 
 
@@ -47,15 +45,8 @@ def _store(root: Path, seconds: tuple[float, ...]) -> Store:
 
 @pytest.fixture(scope="module")
 def browser():
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} not found: run scripts/install.sh (it installs Debian's chromium for these tests)")
-    from playwright.sync_api import expect, sync_playwright
-
-    expect.set_options(timeout=15_000)  # a shared, busy machine: waits are for correctness, not speed
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+    with debian_chromium() as b:
         yield b
-        b.close()
 
 
 class _Served:
@@ -202,19 +193,19 @@ def test_annotate_in_the_browser_then_join_and_publish(browser, tmp_path):
 
     files = LabelLog(store.root).label_files()
     assert [f.name for f in files] == ["ep0001.labels.csv"]
-    labels_cfg = parse_pipeline(store.info().pipeline).labels
-    report = relabel_join(store.root, files, labels_cfg)
+    pipe = parse_pipeline(store.info().pipeline)
+    report = relabel_join(store.root, files, pipe)
     assert report.rejects == [] and report.segments == 4
     out = publish(store.root, tmp_path / "ds", small_pipeline())
     assert out.episodes == 4
-    eps = lr.read_episodes(tmp_path / "ds").to_pylist()
+    eps = lerobot_fmt.read_episodes(tmp_path / "ds").to_pylist()
     got = sorted((e["tasks"][0], e["length"]) for e in eps)
     want = sorted([("Push the red star left", _expected_steps(store, "ep0001", 30, 120)),
                    ("slide the block UP", _expected_steps(store, "ep0001", 90, 215)),
                    ("dont stop now please", _expected_steps(store, "ep0001", 100, 150)),
                    ("bob pushes the moon", _expected_steps(store, "ep0001", 20, 60))])
     assert got == want
-    side = pq.read_table(tmp_path / "ds" / lr.SIDECAR_DIR / "episodes.parquet").to_pylist()
+    side = pq.read_table(tmp_path / "ds" / lerobot_fmt.SIDECAR_DIR / "episodes.parquet").to_pylist()
     assert sorted(r.get("annotator") for r in side if "annotator" in r) in ([], ["alice", "alice", "alice", "bob"])
 
 
@@ -227,7 +218,7 @@ def published(tmp_path_factory):
     for eid in ("ep0000", "ep0001"):
         log.put(eid, "carol", 15, 120, f"move the marker ({eid})", 3.5)
         log.put(eid, "carol", 60, 200, "push it to the right", 4.7)
-    relabel_join(store.root, log.label_files(), parse_pipeline(store.info().pipeline).labels)
+    relabel_join(store.root, log.label_files(), parse_pipeline(store.info().pipeline))
     publish(store.root, root / "ds", small_pipeline())
     return store, root / "ds"
 
@@ -282,13 +273,13 @@ def test_view_a_store_and_the_dataset_published_from_it(browser, published, tmp_
         page, errors = _page(browser, served)
         expect(page.locator("#episodes tbody tr")).to_have_count(4)
         expect(page.locator("#episodes")).to_contain_text("push it to the right")
-        length = lr.read_episodes(ds).column("length")[1].as_py()
+        length = lerobot_fmt.read_episodes(ds).column("length")[1].as_py()
         page.click("#episodes tbody tr >> nth=1")
         page.wait_for_selector("#player[data-ready='1']")
         _expect_frame(page, 0)
         page.keyboard.press("End")
         _expect_frame(page, length - 1)
-        data = lr.read_data(ds)
+        data = lerobot_fmt.read_data(ds)
         data = data.filter(pc.equal(data.column("episode_index"), 1))
         busy = int(np.argmax(np.linalg.norm(np.stack(data.column("action").to_numpy(zero_copy_only=False)), axis=1)))
         page.goto(f"http://127.0.0.1:{served.port}/#episode=1&pos={busy}")

@@ -9,10 +9,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from ltdata_cli.main import app
 from typer.testing import CliRunner
 
 from ltdata.extras import MissingExtraError, quiet_tensorflow, require_extra
-from ltdata_cli.main import app
 
 runner = CliRunner()
 

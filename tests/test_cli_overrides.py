@@ -8,15 +8,16 @@ by a recorder that stops the command, so each flag/--set pair costs milliseconds
 from __future__ import annotations
 
 import json
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import pytest
+from ltdata_cli.main import app
 from typer.testing import CliRunner
 
 from ltdata.config import Override, Pipeline, apply_overrides, gather_overrides, load_pipeline, parse_set_option
 from ltdata.errors import UsageError
 from ltdata.store import Store, StoreInfo
-from ltdata_cli.main import app
 
 runner = CliRunner()
 
@@ -27,7 +28,7 @@ class _Stop(Exception):
 
 def _recorder(seen: dict[str, Any]) -> Callable[..., Any]:
     def record(*args: Any, **kwargs: Any) -> Any:
-        seen["config"] = args[2]  # every stage takes (input, output/labels, config, ...)
+        seen["config"] = args[2]  # every stage takes (input, output/labels, pipeline or config, ...)
         raise _Stop
 
     return record
@@ -80,12 +81,14 @@ PAIRS = [
      0.2, 0.0),
     ("publish", ["--format-variant", "tfrecord"], "rlds.variant=array_record", lambda p: p.rlds.variant,
      "tfrecord", "array_record"),
-    ("relabel-join", ["--time-unit", "frame"], "labels.time_unit=s", lambda c: c.time_unit, "frame", "s"),
-    ("relabel-join", ["--clip-tolerance", "0.5"], "labels.clip_tolerance_s=2", lambda c: c.clip_tolerance_s, 0.5, 2.0),
-    ("relabel-join", ["--min-steps", "3"], "labels.min_steps=4", lambda c: c.min_steps, 3, 4),
-    ("relabel-join", ["--gap-policy", "split"], "labels.gap_policy=reject", lambda c: c.gap_policy, "split", "reject"),
-    ("relabel-join", ["--no-nfkc"], "labels.nfkc=true", lambda c: c.nfkc, False, True),
-    ("relabel-join", ["--no-lowercase"], "labels.lowercase=true", lambda c: c.lowercase, False, True),
+    ("relabel-join", ["--time-unit", "frame"], "labels.time_unit=s", lambda p: p.labels.time_unit, "frame", "s"),
+    ("relabel-join", ["--clip-tolerance", "0.5"], "labels.clip_tolerance_s=2", lambda p: p.labels.clip_tolerance_s,
+     0.5, 2.0),
+    ("relabel-join", ["--min-steps", "3"], "labels.min_steps=4", lambda p: p.labels.min_steps, 3, 4),
+    ("relabel-join", ["--gap-policy", "split"], "labels.gap_policy=reject", lambda p: p.labels.gap_policy, "split",
+     "reject"),
+    ("relabel-join", ["--no-nfkc"], "labels.nfkc=true", lambda p: p.labels.nfkc, False, True),
+    ("relabel-join", ["--no-lowercase"], "labels.lowercase=true", lambda p: p.labels.lowercase, False, True),
     ("train", ["--steps", "7"], "steps=9", lambda c: c.steps, 7, 9),
     ("train", ["--batch-size", "4"], "batch_size=6", lambda c: c.batch_size, 4, 6),
     ("train", ["--image-size", "80x45"], "model.image_width=96", lambda c: c.model.image_width, 80, 96),
@@ -128,7 +131,7 @@ def test_the_issue_cases(build):
     assert build("ingest", "--set", "sync.control_rate_hz=2").sync.control_rate_hz == 2.0
     assert build("publish", "--set", "publish.codec=h264").publish.codec == "h264"
     assert build("publish", "--set", "publish.validation_share=0").publish.validation_share == 0.0
-    assert build("relabel-join", "--set", "labels.lowercase=true").lowercase is True
+    assert build("relabel-join", "--set", "labels.lowercase=true").labels.lowercase is True
 
 
 @pytest.mark.parametrize("argv,needle", [

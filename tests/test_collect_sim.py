@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from ltdata.config import LabelsConfig, apply_overrides, load_pipeline
+from ltdata.config import LabelsConfig, Pipeline, apply_overrides, load_pipeline
 from ltdata.errors import LtdataError
 from ltdata.executor import LocalExecutor
 from ltdata.labels.readers import read_label_file
@@ -138,7 +138,7 @@ def test_full_flow_collect_ingest_relabel_publish(collected, ingested, tmp_path)
 
     labels = sorted((collected / LABELS_DIR).glob("*.csv"))
     n_labels = sum(len(CollectTruth.load(collected / RAW_DIR / p.stem).labels) for p in labels)
-    report = relabel_join(ingested.root, labels, LabelsConfig())
+    report = relabel_join(ingested.root, labels, Pipeline(labels=LabelsConfig()))
     segments = ingested.segments()
     assert segments is not None and segments.num_rows >= n_labels // 2
     assert all(r.reason in ("too_short", "spans_gap") for r in report.rejects)

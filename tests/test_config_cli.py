@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 
 import pytest
+from ltdata_cli.main import app
 from typer.testing import CliRunner
 
 from ltdata.config import apply_overrides, bundled_pipelines, load_pipeline, parse_set_option
 from ltdata.errors import LtdataError
-from ltdata_cli.main import app
 
 runner = CliRunner()
 

@@ -26,7 +26,7 @@ def demo_out(tmp_path_factory) -> Path:
     collect(out / "sim", CollectConfig(minutes=0.2, episode_minutes=0.1, seed=3, labels_per_episode=6))
     pipe = load_pipeline("language_table_sim")
     ingest(out / "sim" / RAW_DIR, out / "store", pipe, qa_plots=False)
-    relabel_join(out / "store", sorted((out / "sim" / LABELS_DIR).glob("*.csv")), pipe.labels)
+    relabel_join(out / "store", sorted((out / "sim" / LABELS_DIR).glob("*.csv")), pipe)
     publish(out / "store", out / "lerobot", pipe)
     return out
 

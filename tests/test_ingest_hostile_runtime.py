@@ -151,9 +151,8 @@ def test_read_only_output_is_one_line_and_exit_1(make_episode, tmp_path):
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
 def test_disk_full_is_one_line_and_exit_1(make_episode, tmp_path):
-    from typer.testing import CliRunner
-
     from ltdata_cli.main import app
+    from typer.testing import CliRunner
 
     make_episode("ep", duration_s=3.0)
     out = tmp_path / "store"

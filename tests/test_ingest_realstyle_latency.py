@@ -12,12 +12,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from ltdata_cli.main import app
 from typer.testing import CliRunner
 
 from ltdata.config import apply_overrides, load_pipeline
 from ltdata.stages.ingest import LATENCY_DIR, ingest
 from ltdata.store import Store
-from ltdata_cli.main import app
+from tests.support.frame_truth import frame_ok
 from tests.support.realstyle import PIPELINE_OVERRIDES, RealStyleTruth, write_corpus
 
 LATENCY = 0.12  # one camera, one latency, away from the 80 ms default
@@ -62,13 +63,11 @@ def test_auto_latency_is_right_within_its_stated_error(recorded, tmp_path):
         assert lat["method"] == "estimated" and err <= 0.010, lat
         assert err <= 3 * lat["stderr_s"] and lat["stderr_s"] <= 0.005
         assert store.episode_meta(eid)["cameras"]["cam0"]["latency"]["why"].startswith("own estimate")
-        # the frames chosen are the truly captured ones (+-1 only within 2 ms of a capture)
+        # the frames chosen are the truly captured ones (+-1 only across a capture within 2 ms)
         cap = RealStyleTruth.load(recorded / eid).capture_ns
         steps = store.steps(eid)
         ticks, picked = steps["time_ns"].to_numpy(), steps["cam0.frame_index"].to_numpy()
-        true_idx = np.searchsorted(cap, ticks, side="right") - 1
-        near = np.min(np.abs(cap[None, :] - ticks[:, None]), axis=1) < 2_000_000
-        assert np.all((picked == true_idx) | (near & (np.abs(picked - true_idx) <= 1)))
+        assert np.all(frame_ok(cap, ticks, picked))
         assert (store.episode_dir(eid) / "sync_qa.png").stat().st_size > 1000
 
 

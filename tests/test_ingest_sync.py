@@ -13,13 +13,7 @@ from ltdata.store import Store
 from ltdata.sync.align import choose_frames, hold
 
 from .conftest import small_pipeline
-
-
-def _truth_frame(truth, ticks):
-    """Latest frame truly captured at or before each tick (and whether a capture is within 2 ms)."""
-    idx = np.searchsorted(truth.capture_ns, ticks, side="right") - 1
-    near = np.min(np.abs(truth.capture_ns[None, :] - ticks[:, None]), axis=1) < 2_000_000
-    return idx, near
+from .support.frame_truth import frame_ok
 
 
 def test_configured_latency_matches_truth(raw_corpus, tmp_path):
@@ -37,8 +31,7 @@ def test_configured_latency_matches_truth(raw_corpus, tmp_path):
         # ticks on the 5 Hz grid
         assert np.all(ticks % pipe.control_period_ns == 0)
         frame = steps.column(schema.frame_index_col("main")).to_numpy()
-        true_idx, near = _truth_frame(truth, ticks)
-        wrong = (frame != true_idx) & ~(near & (np.abs(frame - true_idx) <= 1))
+        wrong = ~frame_ok(truth.capture_ns, ticks, frame)
         assert not wrong.any(), f"{eid}: {wrong.sum()} ticks picked the wrong frame"
         # measured state: linear interpolation of the 100 Hz log (truth is the continuous path)
         eff = np.stack(steps.column(schema.EFFECTOR.store).to_numpy(zero_copy_only=False))

@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from ltdata.config import LabelsConfig
+from ltdata.config import LabelsConfig, Pipeline
 from ltdata.labels.synthetic import write_labels
 from ltdata.labels.text import _clean_bytes, clean_array, clean_text
 from ltdata.labels.timeline import EPISODE_TIMELINE, INDEX_FILE, load_index, timeline_table
@@ -77,7 +77,7 @@ def _labels(path: Path, eid: str, text: str) -> Path:
 
 
 def test_written_tables_read_back_with_the_store_schemas(store_dir, tmp_path):
-    relabel_join(store_dir, [_labels(tmp_path / "a.csv", "ep0000", "push it")], LabelsConfig())
+    relabel_join(store_dir, [_labels(tmp_path / "a.csv", "ep0000", "push it")], Pipeline(labels=LabelsConfig()))
     assert pq.read_schema(store_dir / SEGMENTS_FILE).equals(SEGMENT_SCHEMA)
     assert pq.read_schema(store_dir / LABELS_FILE).equals(LABEL_SCHEMA)
     seg = Store.open(store_dir).segments()
@@ -86,13 +86,13 @@ def test_written_tables_read_back_with_the_store_schemas(store_dir, tmp_path):
 
 def test_lost_pieces_file_joins_the_kept_files_again(store_dir, tmp_path):
     a, b = _labels(tmp_path / "a.csv", "ep0000", "a"), _labels(tmp_path / "b.csv", "ep0001", "b")
-    relabel_join(store_dir, [a], LabelsConfig())
+    relabel_join(store_dir, [a], Pipeline(labels=LabelsConfig()))
     (store_dir / LABELS_FILE).unlink()
-    report = relabel_join(store_dir, [b], LabelsConfig())
+    report = relabel_join(store_dir, [b], Pipeline(labels=LabelsConfig()))
     assert report.labels_read == 4 and report.files == 2
     seg = Store.open(store_dir).segments()
     assert set(seg.column("instruction").to_pylist()) == {"a", "b"}
-    relabel_join(store_dir, [a, b], LabelsConfig(), replace=True)
+    relabel_join(store_dir, [a, b], Pipeline(labels=LabelsConfig()), replace=True)
     assert Store.open(store_dir).segments().equals(seg)
 
 

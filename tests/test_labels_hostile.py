@@ -10,15 +10,15 @@ from pathlib import Path
 
 import pyarrow as pa
 import pytest
+from ltdata_cli.main import app
 from typer.testing import CliRunner
 
-from ltdata.config import LabelsConfig
+from ltdata.config import LabelsConfig, Pipeline
 from ltdata.errors import StrictError
 from ltdata.labels.synthetic import write_labels
 from ltdata.locks import LockedError, exclusive_lock
 from ltdata.stages.relabel_join import relabel_join
 from ltdata.store import Store, hash_file
-from ltdata_cli.main import app
 
 from .test_labels_join import base_store  # noqa: F401  (the shared ingested store fixture)
 
@@ -79,7 +79,7 @@ def _episode_hashes(store_dir: Path) -> dict[str, str]:
 
 def _join_with_good(store_dir: Path, bad: Path, good: list[Path], **kw):
     before, episodes = _hashes([bad, *good]), _episode_hashes(store_dir)
-    report = relabel_join(store_dir, [bad, *good], LabelsConfig(**kw), replace=True)
+    report = relabel_join(store_dir, [bad, *good], Pipeline(labels=LabelsConfig(**kw)), replace=True)
     assert _hashes([bad, *good]) == before and _episode_hashes(store_dir) == episodes
     instructions = set(Store.open(store_dir).segments().column("instruction").to_pylist())
     assert {"move the green star down", "push the yellow heart right"} <= instructions, "the good files must be joined"
@@ -197,12 +197,12 @@ def test_overflowing_nan_and_inf_times_are_bad_range(store_dir, good_files, tmp_
 def test_strict_fails_on_overflow_and_leaves_the_store_untouched(store_dir, tmp_path):
     good = write_labels(tmp_path / "good.csv", pa.Table.from_pylist([
         {"episode_id": "ep0001", "start_s": 1.0, "end_s": 4.0, "instruction": "a first batch"}]))
-    relabel_join(store_dir, [good], LabelsConfig())
+    relabel_join(store_dir, [good], Pipeline(labels=LabelsConfig()))
     before = {p.name: hash_file(p) for p in store_dir.iterdir() if p.is_file()}
     bad = write_labels(tmp_path / "bad.csv", pa.Table.from_pylist([
         {"episode_id": "ep0002", "start_frame": -1e19, "end_frame": 30.0, "instruction": "from step zero?"}]))
     with pytest.raises(StrictError, match="bad_range"):
-        relabel_join(store_dir, [bad], LabelsConfig(), strict=True)
+        relabel_join(store_dir, [bad], Pipeline(labels=LabelsConfig()), strict=True)
     result = CliRunner().invoke(app, ["relabel-join", str(store_dir), str(bad), "--strict"])
     assert result.exit_code == 1 and "bad_range" in result.output
     assert {p.name: hash_file(p) for p in store_dir.iterdir() if p.is_file()} == before
@@ -232,7 +232,7 @@ def test_zero_width_and_bidi_characters_are_removed(store_dir, good_files, tmp_p
     labels = write_labels(tmp_path / "zw.jsonl", pa.Table.from_pylist([
         {"episode_id": "ep0002", "start_s": 1.0, "end_s": 4.0, "instruction": sneaky},
         {"episode_id": "ep0002", "start_s": 1.0, "end_s": 4.0, "instruction": "push the red star left now"}]))
-    report = relabel_join(store_dir, [labels, *good_files], LabelsConfig())
+    report = relabel_join(store_dir, [labels, *good_files], Pipeline(labels=LabelsConfig()))
     assert not report.rejects
     seg = [s for s in Store.open(store_dir).segments().to_pylist() if s["episode_id"] == "ep0002"]
     assert [(s["instruction"], s["count"]) for s in seg] == [("push the red star left now", 2)]  # one, not two
@@ -248,7 +248,7 @@ def test_long_instruction_is_a_row_reject(store_dir, good_files, tmp_path):
     assert [(r.record, r.reason) for r in report.rejects] == [("row 0", "text_too_long"), ("row 2", "text_too_long")]
     assert "35999 UTF-8 bytes" in report.rejects[0].message  # "push " x 7200, trailing space trimmed
     assert "é" * 256 in instructions
-    small = relabel_join(store_dir, [bad], LabelsConfig(max_instruction_bytes=20), replace=True)
+    small = relabel_join(store_dir, [bad], Pipeline(labels=LabelsConfig(max_instruction_bytes=20)), replace=True)
     assert [r.reason for r in small.rejects] == ["text_too_long"] * 3
 
 
@@ -269,12 +269,12 @@ def test_a_second_writer_is_refused_while_the_store_is_locked(store_dir, good_fi
     before = {p.name: hash_file(p) for p in store_dir.iterdir() if p.is_file()}
     with exclusive_lock(store_dir, "store"):
         with pytest.raises(LockedError, match="in use by pid"):
-            relabel_join(store_dir, good_files, LabelsConfig())
+            relabel_join(store_dir, good_files, Pipeline(labels=LabelsConfig()))
         result = CliRunner().invoke(app, ["relabel-join", str(store_dir), *map(str, good_files)])
         assert result.exit_code == 1
         assert "in use by pid" in result.output and "Traceback" not in result.output
     assert {p.name: hash_file(p) for p in store_dir.iterdir() if p.is_file() and p.name != ".lock"} == before
-    relabel_join(store_dir, good_files, LabelsConfig())  # released: joins now
+    relabel_join(store_dir, good_files, Pipeline(labels=LabelsConfig()))  # released: joins now
     assert not (store_dir / ".lock").exists()
     assert set(Store.open(store_dir).segments().column("instruction").to_pylist()) == {
         "move the green star down", "push the yellow heart right"}

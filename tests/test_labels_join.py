@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from ltdata.config import LabelsConfig
+from ltdata.config import LabelsConfig, Pipeline
 from ltdata.errors import LtdataError
 from ltdata.labels.synthetic import generate_labels, write_labels
 from ltdata.labels.timeline import pieces
@@ -90,7 +90,7 @@ def test_matches_reference_on_random_labels(store_dir, tmp_path):
     vt = store.frames("ep0000", "main").column("video_time_s").to_numpy()
     rows.append({"episode_id": "ep0000", "start": float(vt[45]), "end": float(vt[200]), "unit": "s", "instruction": "edge"})
     labels = _csv(tmp_path / "l.csv", rows)
-    report = relabel_join(store_dir, [labels], LabelsConfig(min_steps=1))
+    report = relabel_join(store_dir, [labels], Pipeline(labels=LabelsConfig(min_steps=1)))
     seg = Store.open(store_dir).segments()
     by_row: dict[int, list] = {}
     for r in pq.read_table(store.root / "segment_labels.parquet").to_pylist():
@@ -123,7 +123,7 @@ def test_every_reject_reason(store_dir, tmp_path):
         {"episode_id": "ep0001", "start_s": -3.0, "end_s": 2.0, "instruction": "before the start"},
         {"episode_id": "ep0001", "start_s": float(vt_end) + 0.5, "end_s": float(vt_end) + 0.9, "instruction": "after, in tolerance"},
     ]
-    report = relabel_join(store_dir, [_csv(tmp_path / "l.csv", rows)], LabelsConfig())
+    report = relabel_join(store_dir, [_csv(tmp_path / "l.csv", rows)], Pipeline(labels=LabelsConfig()))
     reasons = {int(r.record.split()[1]): r.reason for r in report.rejects}
     assert reasons == {1: "unknown_episode", 2: "bad_range", 3: "bad_range", 4: "empty_text", 5: "too_short",
                        6: "outside_episode", 7: "outside_episode", 8: "outside_episode"}
@@ -138,14 +138,14 @@ def test_clip_within_tolerance_and_min_steps(store_dir, tmp_path):
     rows = [{"episode_id": "ep0001", "start_s": -0.5, "end_s": 2.0, "instruction": "clipped start"},
             {"episode_id": "ep0001", "start_s": vt_end - 2.0, "end_s": vt_end + 0.5, "instruction": "clipped end"},
             {"episode_id": "ep0001", "start_s": 3.0, "end_s": 3.7, "instruction": "three steps"}]
-    report = relabel_join(store_dir, [_csv(tmp_path / "l.csv", rows)], LabelsConfig(min_steps=4))
+    report = relabel_join(store_dir, [_csv(tmp_path / "l.csv", rows)], Pipeline(labels=LabelsConfig(min_steps=4)))
     seg = Store.open(store_dir).segments().to_pylist()
     runs = [r for r in Store.open(store_dir).runs().to_pylist() if r["episode_id"] == "ep0001"]
     by_text = {(s["instruction"], s["run"]): s for s in seg}
     assert by_text[("clipped start", 0)]["first_step"] == 0
     assert by_text[("clipped end", runs[-1]["run"])]["last_step"] == runs[-1]["n_steps"] - 1
     assert [r.reason for r in report.rejects] == ["too_short"]
-    report = relabel_join(store_dir, [_csv(tmp_path / "l.csv", rows)], LabelsConfig(min_steps=4, clip_tolerance_s=0.1), replace=True)
+    report = relabel_join(store_dir, [_csv(tmp_path / "l.csv", rows)], Pipeline(labels=LabelsConfig(min_steps=4, clip_tolerance_s=0.1)), replace=True)
     assert sorted(r.reason for r in report.rejects) == ["outside_episode", "outside_episode", "too_short"]
 
 
@@ -163,7 +163,7 @@ def test_overlaps_duplicates_and_many_files(store_dir, tmp_path):
     ]))
     c = write_labels(tmp_path / "c.parquet", pa.Table.from_pylist([
         {"episode_id": "ep0001", "start": 2.0, "end": 5.0, "instruction": "slide staryellow down", "label_id": "x1"}]))
-    report = relabel_join(store_dir, [a, b, b2, c], LabelsConfig(time_unit="s"))
+    report = relabel_join(store_dir, [a, b, b2, c], Pipeline(labels=LabelsConfig(time_unit="s")))
     seg = Store.open(store_dir).segments()
     assert report.labels_read == 6 and not report.rejects
     assert seg.num_rows == report.accepted - report.merged_duplicates
@@ -187,39 +187,39 @@ def test_incremental_and_idempotent(store_dir, tmp_path):
     a = _csv(tmp_path / "a.csv", [{"episode_id": "ep0000", "start_s": 1.0, "end_s": 4.0, "instruction": "a"}])
     b = _csv(tmp_path / "b.csv", [{"episode_id": "ep0001", "start_s": 1.0, "end_s": 4.0, "instruction": "b"},
                                   {"episode_id": "zzz", "start_s": 1.0, "end_s": 4.0, "instruction": "bad"}])
-    relabel_join(store_dir, [a], LabelsConfig())
+    relabel_join(store_dir, [a], Pipeline(labels=LabelsConfig()))
     store = Store.open(store_dir)
     first = store.segments()
-    again = relabel_join(store_dir, [a], LabelsConfig())
+    again = relabel_join(store_dir, [a], Pipeline(labels=LabelsConfig()))
     assert again.files_skipped == 1 and again.labels_read == 0
     assert store.segments().equals(first)
-    added = relabel_join(store_dir, [b], LabelsConfig())  # a new batch: only b is read
+    added = relabel_join(store_dir, [b], Pipeline(labels=LabelsConfig()))  # a new batch: only b is read
     assert added.labels_read == 2 and added.files_skipped == 0
     seg = store.segments()
     assert set(seg.column("instruction").to_pylist()) == {"a", "b"}
     assert [r.reason for r in store.rejects("relabel-join")] == ["unknown_episode"]
-    assert relabel_join(store_dir, [a, b], LabelsConfig()).labels_read == 0
+    assert relabel_join(store_dir, [a, b], Pipeline(labels=LabelsConfig())).labels_read == 0
     assert store.segments().equals(seg) and len(store.rejects("relabel-join")) == 1
     _csv(a, [{"episode_id": "ep0000", "start_s": 1.0, "end_s": 4.0, "instruction": "a changed"}])  # edited batch is redone
-    relabel_join(store_dir, [a], LabelsConfig())
+    relabel_join(store_dir, [a], Pipeline(labels=LabelsConfig()))
     assert set(store.segments().column("instruction").to_pylist()) == {"a changed", "b"}
-    changed = relabel_join(store_dir, [], LabelsConfig(lowercase=True))  # new options: every recorded file again
+    changed = relabel_join(store_dir, [], Pipeline(labels=LabelsConfig(lowercase=True)))  # new options: every recorded file again
     assert changed.labels_read == 3
     meta = json.loads((store.root / META_FILE).read_text())
     assert meta["text_cleaning"]["lowercase"] is True and len(meta["files"]) == 2
-    assert set(Store.open(relabel_join(store_dir, [b], LabelsConfig(), replace=True).store).segments().column("instruction").to_pylist()) == {"b"}
+    assert set(Store.open(relabel_join(store_dir, [b], Pipeline(labels=LabelsConfig()), replace=True).store).segments().column("instruction").to_pylist()) == {"b"}
 
 
 def test_time_unit_is_never_guessed(store_dir, tmp_path):
     plain = _csv(tmp_path / "plain.csv", [{"episode_id": "ep0000", "start": 1.0, "end": 4.0, "instruction": "x"}])
-    report = relabel_join(store_dir, [plain], LabelsConfig())
+    report = relabel_join(store_dir, [plain], Pipeline(labels=LabelsConfig()))
     assert [r.reason for r in report.rejects] == ["bad_time_unit"]
     bad_unit = _csv(tmp_path / "u.csv", [{"episode_id": "ep0000", "start": 1.0, "end": 4.0, "unit": "minutes", "instruction": "x"},
                                          {"episode_id": "ep0000", "start": 30, "end": 120, "unit": "frames", "instruction": "y"}])
-    report = relabel_join(store_dir, [bad_unit], LabelsConfig(), replace=True)
+    report = relabel_join(store_dir, [bad_unit], Pipeline(labels=LabelsConfig()), replace=True)
     assert [r.reason for r in report.rejects] == ["bad_time_unit"] and report.segments == 1
     with pytest.raises(LtdataError, match="strict"):
-        relabel_join(store_dir, [bad_unit], LabelsConfig(), replace=True, strict=True)
+        relabel_join(store_dir, [bad_unit], Pipeline(labels=LabelsConfig()), replace=True, strict=True)
 
 
 def test_gap_split_or_reject(gap_store, tmp_path):
@@ -235,7 +235,7 @@ def test_gap_split_or_reject(gap_store, tmp_path):
     ])
     work = tmp_path / "store"
     shutil.copytree(gap_store, work)
-    report = relabel_join(work, [labels], LabelsConfig())
+    report = relabel_join(work, [labels], Pipeline(labels=LabelsConfig()))
     seg = Store.open(work).segments().to_pylist()
     across = [s for s in seg if s["instruction"] == "across the gap"]
     assert sorted(s["run"] for s in across) == [0, 1] and report.split_labels == 1
@@ -244,7 +244,7 @@ def test_gap_split_or_reject(gap_store, tmp_path):
     # two frames across the dropout: only run 0's last step (it shows frame f) lies between their captures
     edge = [s for s in seg if s["instruction"] == "inside the gap"]
     assert [(s["run"], s["first_step"], s["last_step"]) for s in edge] == [(0, runs[0]["n_steps"] - 1, runs[0]["n_steps"] - 1)]
-    report = relabel_join(work, [labels], LabelsConfig(gap_policy="reject"))
+    report = relabel_join(work, [labels], Pipeline(labels=LabelsConfig(gap_policy="reject")))
     assert [(r.record, r.reason) for r in report.rejects] == [("row 0", "spans_gap")]
     assert sorted(s["instruction"] for s in Store.open(work).segments().to_pylist()) == ["before", "inside the gap"]
 
@@ -253,7 +253,7 @@ def test_synthetic_labels_demo_path(store_dir, raw_corpus, tmp_path):
     raw, _ = raw_corpus
     truths = {p.name: Truth.load(p / "truth.npz") for p in sorted(raw.iterdir()) if (p / "truth.npz").exists()}
     table = generate_labels(truths, seed=1)
-    report = relabel_join(store_dir, [write_labels(tmp_path / "syn.csv", table)], LabelsConfig())
+    report = relabel_join(store_dir, [write_labels(tmp_path / "syn.csv", table)], Pipeline(labels=LabelsConfig()))
     assert {r.reason for r in report.rejects} >= {"unknown_episode", "bad_range", "empty_text", "outside_episode"}
     assert report.merged_duplicates >= 1
     assert report.segments >= 0.7 * table.num_rows - len(report.rejects)

@@ -8,15 +8,14 @@ from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-import pytest
+from ltdata_cli.main import app
 from typer.testing import CliRunner
 
-from ltdata.config import LabelsConfig
+from ltdata.config import LabelsConfig, Pipeline
 from ltdata.labels.label_studio import read_export
 from ltdata.labels.synthetic import write_labels
 from ltdata.stages.relabel_join import relabel_join
 from ltdata.store import Store
-from ltdata_cli.main import app
 
 from .test_labels_join import base_store  # noqa: F401  (the shared ingested store fixture)
 
@@ -87,7 +86,7 @@ def test_import_joins_with_rejects(base_store, tmp_path):
     shutil.copytree(base_store, store_dir)
     path = tmp_path / "export.json"
     path.write_text(EXPORT, encoding="utf-8")
-    report = relabel_join(store_dir, [path], LabelsConfig())
+    report = relabel_join(store_dir, [path], Pipeline(labels=LabelsConfig()))
     reasons = sorted((r.record, r.reason) for r in report.rejects)
     assert reasons == [("row 3 (1/11/r1c)", "empty_text"), ("row 5 (2/21/x1)", "unknown_episode")]
     seg = Store.open(store_dir).segments().to_pylist()
@@ -97,7 +96,7 @@ def test_import_joins_with_rejects(base_store, tmp_path):
     # the same behaviour as a native frame-unit label lands on the same steps
     native = write_labels(tmp_path / "n.csv", pa.table({"episode_id": ["ep0000"], "start_frame": [30], "end_frame": [120],
                                                          "instruction": ["push the red star up"]}))
-    relabel_join(store_dir, [native], LabelsConfig())
+    relabel_join(store_dir, [native], Pipeline(labels=LabelsConfig()))
     pieces = pq.read_table(store_dir / "segment_labels.parquet").to_pylist()
     ranges = {}
     for p in pieces:
@@ -129,7 +128,7 @@ def test_export_tasks_then_import_roundtrip(base_store, tmp_path):
     export.write_text(json.dumps(tasks))
     store_dir = tmp_path / "store"
     shutil.copytree(base_store, store_dir)
-    report = relabel_join(store_dir, [export], LabelsConfig())
+    report = relabel_join(store_dir, [export], Pipeline(labels=LabelsConfig()))
     assert not report.rejects
     seg = Store.open(store_dir).segments()
     assert set(seg.column("episode_id").to_pylist()) == set(store.episode_ids())
@@ -140,5 +139,5 @@ def test_bad_export_is_a_file_reject(tmp_path, base_store):
     shutil.copytree(base_store, store_dir)
     bad = tmp_path / "bad.json"
     bad.write_text('{"not": "a list"}')
-    report = relabel_join(store_dir, [bad, tmp_path / "missing.csv"], LabelsConfig())
+    report = relabel_join(store_dir, [bad, tmp_path / "missing.csv"], Pipeline(labels=LabelsConfig()))
     assert sorted(r.reason for r in report.rejects) == ["bad_label", "missing_file"]  # JSON, but not an export

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import pyarrow as pa
 import pytest
+from ltdata_cli.main import app
 from typer.testing import CliRunner
 
 from ltdata.labels.synthetic import write_labels
 from ltdata.stats import compute_stats, union_steps
 from ltdata.store import Store
-from ltdata_cli.main import app
 
 from .test_labels_join import base_store  # noqa: F401  (the shared ingested store fixture)
 

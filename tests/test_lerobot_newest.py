@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import ltdata
-from ltdata.formats import lerobot as lr
+from ltdata.formats import lerobot as lerobot_fmt
 from ltdata.stages.ingest import ingest
 from ltdata.stages.publish import publish
 
@@ -42,13 +42,13 @@ def test_newest_stock_lerobot_loads_an_ltdata_dataset(raw_corpus, tmp_path):
     ingest(raw, tmp_path / "store", small_pipeline(), qa_plots=False)
     out = tmp_path / "ds"
     publish(tmp_path / "store", out, small_pipeline(**{"publish.layout": "collect"}))
-    data = lr.read_data(out).sort_by("index")
+    data = lerobot_fmt.read_data(out).sort_by("index")
     expected = tmp_path / "expected.npz"
     np.savez(expected, action=np.stack(data.column("action").to_numpy(zero_copy_only=False)).astype(np.float32),
              state=np.stack(data.column("observation.state").to_numpy(zero_copy_only=False)).astype(np.float32),
              camera_key=np.array("observation.images.main"))
     got = _stock("read", str(out), str(expected))
-    info = lr.read_info(out)
+    info = lerobot_fmt.read_info(out)
     assert got["frames"] == info["total_frames"] == data.num_rows
     assert got["episodes"] == info["total_episodes"] and got["fps"] == info["fps"]
     assert got["frame_shape"] == [3, 180, 320] and 0.0 < got["frame_mean"] < 1.0
@@ -59,7 +59,7 @@ def test_ltdata_loads_and_validates_what_newest_stock_lerobot_writes(tmp_path):
     out = tmp_path / "stock"
     got = _stock("write", str(out))
     assert got["lerobot"].split(".")[:2] >= ["0", "6"]
-    assert lr.validate(out, decode=True) == []
+    assert lerobot_fmt.validate(out, decode=True) == []
     ds = ltdata.load(out)
     assert ds.fps == 10 and ds.lengths == [6, 6] and ds.cameras == ["cam"]
     ep = ds[1]

@@ -72,7 +72,8 @@ def test_image_stored_lerobot_camera_is_readable(tmp_path):
     """A dataset written by stock LeRobot with an `image` (not video) camera: frames decode from the bytes."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    feats = {"observation.images.cam": {"dtype": "image", "shape": (24, 32, 3), "names": ["height", "width", "channels"]},
+    feats = {"observation.images.cam": {"dtype": "image", "shape": (24, 32, 3),
+                                        "names": ["height", "width", "channels"]},
              "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
              "action": {"dtype": "float32", "shape": (2,), "names": ["dx", "dy"]}}
     root = tmp_path / "img_ds"

@@ -18,13 +18,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from ltdata_cli.main import app
 from typer.testing import CliRunner
 
-from ltdata.formats import lerobot as lr
+from ltdata.formats import lerobot as lerobot_fmt
 from ltdata.locks import LockedError, exclusive_lock
 from ltdata.stages.publish import publish, split_of
 from ltdata.store import Store, hash_file
-from ltdata_cli.main import app
 
 from .conftest import small_pipeline
 from .test_publish_lerobot_interop import copy_store, overlapping_spans, store  # noqa: F401
@@ -87,9 +87,9 @@ def test_non_finite_values_never_reach_a_dataset(store, tmp_path):  # noqa: F811
     assert set(bad) == want and {r.reason for r in report.rejects} == {"non_finite"}
     assert "action[0] = 1e+39 at step 2" in bad[next(iter(_covering(st, e0, run[e0], 2)))].message
     assert report.episodes == len(spans) - 3
-    stats_text = (tmp_path / "ds" / lr.STATS_PATH).read_text()
+    stats_text = (tmp_path / "ds" / lerobot_fmt.STATS_PATH).read_text()
     json.loads(stats_text, parse_constant=_no_constant)  # no NaN / Infinity / -Infinity anywhere
-    assert lr.validate(tmp_path / "ds") == []
+    assert lerobot_fmt.validate(tmp_path / "ds") == []
     assert _tree_hashes(st.root / "episodes" / e2) == untouched
     one = copy_store(store, tmp_path / "store_one_bad")  # --layout collect: the whole run holding the value goes
     _set_step(one, e0, "action", run[e0], 2, 0, 1e39)
@@ -103,8 +103,8 @@ def test_non_finite_values_never_reach_a_dataset(store, tmp_path):  # noqa: F811
 
 def test_write_stats_refuses_non_finite(tmp_path):
     with pytest.raises(Exception, match="not finite"):
-        lr.write_stats(tmp_path, {"action": {"mean": np.array([0.0, np.inf])}})
-    assert not (tmp_path / lr.STATS_PATH).exists()
+        lerobot_fmt.write_stats(tmp_path, {"action": {"mean": np.array([0.0, np.inf])}})
+    assert not (tmp_path / lerobot_fmt.STATS_PATH).exists()
 
 
 # ---------------------------------------------------------------------------- names that become paths
@@ -140,7 +140,7 @@ def test_unsafe_camera_name_and_episode_id_in_a_store(store, tmp_path):  # noqa:
     n_victim = sum(s[0] == victim for s in overlapping_spans(store))
     assert [r.reason for r in report.rejects] == ["invalid_id"] * n_victim
     assert report.episodes == len(overlapping_spans(store)) - n_victim
-    assert lr.validate(tmp_path / "ds2") == []
+    assert lerobot_fmt.validate(tmp_path / "ds2") == []
 
 
 # ---------------------------------------------------------------------------- one writer per output
@@ -166,9 +166,9 @@ def test_two_concurrent_publishes_into_one_out(store, tmp_path):  # noqa: F811
     assert result.exit_code == 1, result.output
     lines = [ln for ln in result.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and "dataset is in use by pid" in lines[0] and str(child.pid) in lines[0], result.output
-    assert lr.validate(out) == []
-    info = lr.read_info(out)
-    assert info["total_frames"] == lr.read_data(out).num_rows
+    assert lerobot_fmt.validate(out) == []
+    info = lerobot_fmt.read_info(out)
+    assert info["total_frames"] == lerobot_fmt.read_data(out).num_rows
     assert info["total_episodes"] == len(overlapping_spans(store))
     publish(store.root, tmp_path / "clean", small_pipeline())
     assert _meta_bytes(out) == _meta_bytes(tmp_path / "clean")  # the first publish's dataset is whole
@@ -231,12 +231,13 @@ def test_kill_9_of_a_publish_parent_leaves_no_live_worker(store, tmp_path):  # n
 RLDS_WRITER = """
 import sys, time
 import numpy as np
+from ltdata import schema
 from ltdata.formats import rlds
 
 def build(i):
     time.sleep(0.3)
     return rlds.RldsEpisode("train", {"rgb": np.zeros((2, 8, 8, 3), np.uint8)},
-                            {f.store: np.zeros((2, 2)) for f in rlds.schema.VECTOR_FEATURES}, ["go", "go"], True)
+                            {f.store: np.zeros((2, 2)) for f in schema.VECTOR_FEATURES}, ["go", "go"], True)
 
 if __name__ == "__main__":
     spec = rlds.RldsSpec("kill_test", "1.0.0", 8, 8, ("rgb",), 5.0, variant="array_record")
@@ -254,11 +255,15 @@ def test_kill_9_of_an_rlds_writer_leaves_no_live_worker(tmp_path):
 
 
 class _FirstWorkerDies:
-    """The executor contract (ltdata/executor.py) when a worker process dies: `on_failure(item, why)` for its item."""
+    """The executor contract (ltdata/executor/local.py) when a worker process dies: `on_failure(item, why)`
+    for its item."""
 
     def map_unordered(self, fn, items, *, timeout_s=0.0, on_failure=None):
         for i, item in enumerate(items):
             yield on_failure(item, "lost its worker process (exit code -9)") if i == 0 else fn(item)
+
+    def map_ordered(self, fn, items, *, timeout_s=0.0, on_failure=None, lookahead=0):
+        yield from self.map_unordered(fn, items, timeout_s=timeout_s, on_failure=on_failure)
 
 
 def test_a_lost_worker_rejects_its_store_episode_and_the_rest_is_published(store, tmp_path):  # noqa: F811
@@ -268,7 +273,7 @@ def test_a_lost_worker_rejects_its_store_episode_and_the_rest_is_published(store
     share = small_pipeline().publish.validation_share
     first = min({s[0] for s in overlapping_spans(store)}, key=lambda e: (split_of(e, share) != "train", e))  # 1st task
     assert lost == {s["segment_id"] for s in store.segments().to_pylist() if s["episode_id"] == first}
-    assert report.episodes == len(overlapping_spans(store)) - len(lost) and lr.validate(tmp_path / "ds") == []
+    assert report.episodes == len(overlapping_spans(store)) - len(lost) and lerobot_fmt.validate(tmp_path / "ds") == []
 
 
 # ---------------------------------------------------------------------------- the work folder is data, never code
@@ -296,11 +301,11 @@ def test_crafted_work_folder_files_are_never_executed(store, tmp_path):  # noqa:
     report = publish(store.root, out, small_pipeline())
     assert not marker.exists()
     assert report.resumed_sources == 0 and report.episodes == len(overlapping_spans(store))
-    assert lr.validate(out) == []
+    assert lerobot_fmt.validate(out) == []
 
 
 def test_resume_reads_json_and_parquet_pieces(store, tmp_path):  # noqa: F811
-    from ltdata.stages.publish import RESULT_FILE, VECTORS_FILE
+    from ltdata.stages.publish_worker import RESULT_FILE, VECTORS_FILE
 
     st = copy_store(store, tmp_path / "store")
     victim = st.episode_ids()[2]
@@ -328,7 +333,7 @@ def test_resume_reads_json_and_parquet_pieces(store, tmp_path):  # noqa: F811
     meta["cameras"]["main"]["source"]["path"] = good_source
     meta_path.write_text(json.dumps(meta))
     again = publish(st.root, tmp_path / "d2", small_pipeline())
-    assert again.resumed_sources >= 1 and lr.validate(tmp_path / "d2") == []
+    assert again.resumed_sources >= 1 and lerobot_fmt.validate(tmp_path / "d2") == []
 
 
 # ---------------------------------------------------------------------------- outputs that cannot be written

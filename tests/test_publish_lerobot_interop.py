@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from ltdata import schema
-from ltdata.formats import lerobot as lr
+from ltdata.formats import lerobot as lerobot_fmt
 from ltdata.frames import Resize, read_frames
 from ltdata.stages.ingest import ingest
 from ltdata.stages.publish import publish
@@ -66,7 +66,7 @@ def check_against_store(ds_root: Path, store: Store, width: int = 320, height: i
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset("local/test", root=ds_root, video_backend="torchcodec")
-    side = lr.read_sidecar(ds_root).to_pylist()
+    side = lerobot_fmt.read_sidecar(ds_root).to_pylist()
     assert ds.num_episodes == len(side)
     items = [ds[i] for i in range(len(ds))]
     pos = 0
@@ -101,15 +101,15 @@ def test_segments_layout_loads_in_lerobot(store, tmp_path):
     report = publish(store.root, out, small_pipeline())
     spans = overlapping_spans(store)
     assert report.episodes == len(spans) and report.rejects == []
-    assert lr.validate(out, decode=True) == []
+    assert lerobot_fmt.validate(out, decode=True) == []
     check_against_store(out, store)
-    info = lr.read_info(out)
+    info = lerobot_fmt.read_info(out)
     assert info["fps"] == 5 and info["robot_type"] == "xarm6"
     assert info["features"]["observation.state"]["names"] == ["x", "y"]
     assert "observation.joint_1" in info["features"]  # extra robot column carried through
-    tasks = lr.read_tasks(out)
+    tasks = lerobot_fmt.read_tasks(out)
     assert sorted(tasks.values()) == sorted({s[4] for s in spans})
-    side = lr.read_sidecar(out).to_pylist()
+    side = lerobot_fmt.read_sidecar(out).to_pylist()
     assert all(r["split"] in ("train", "validation") for r in side)
     # splits by collect episode: every store episode's segments share one split
     by_src: dict[str, set[str]] = {}
@@ -117,8 +117,8 @@ def test_segments_layout_loads_in_lerobot(store, tmp_path):
         by_src.setdefault(r["source_episode_id"], set()).add(r["split"])
     assert all(len(v) == 1 for v in by_src.values())
     # stats: exact mean/std of the published float32 values, images per channel in [0, 1]
-    stats = json.loads((out / lr.STATS_PATH).read_text())
-    data = lr.read_data(out)
+    stats = json.loads((out / lerobot_fmt.STATS_PATH).read_text())
+    data = lerobot_fmt.read_data(out)
     state = np.stack(data.column("observation.state").to_numpy(zero_copy_only=False)).astype(np.float64)
     np.testing.assert_allclose(stats["observation.state"]["mean"], state.mean(0), rtol=1e-12)
     np.testing.assert_allclose(stats["observation.state"]["std"], state.std(0), rtol=1e-12)
@@ -133,10 +133,10 @@ def test_collect_layout_loads_in_lerobot(store, tmp_path):
     pipe = small_pipeline(**{"publish.layout": "collect", "publish.image_width": 160, "publish.image_height": 90})
     report = publish(store.root, out, pipe)
     assert report.episodes == store.runs().num_rows
-    assert lr.read_tasks(out) == {0: schema.LEROBOT_COLLECT_TASK}
-    assert lr.validate(out) == []
+    assert lerobot_fmt.read_tasks(out) == {0: schema.LEROBOT_COLLECT_TASK}
+    assert lerobot_fmt.validate(out) == []
     check_against_store(out, store, 160, 90)
-    side = lr.read_sidecar(out).to_pylist()
+    side = lerobot_fmt.read_sidecar(out).to_pylist()
     labeled = [seg for r in side for seg in json.loads(r["provenance"])["segments"]]
     assert len(labeled) == len(overlapping_spans(store))
 
@@ -150,7 +150,7 @@ def test_rollover_many_files_still_loads(store, tmp_path):
     video_files = list((out / "videos").rglob("*.mp4"))
     assert len(data_files) > 3 and len(video_files) > 3
     assert len(list((out / "data").iterdir())) > 1  # several chunks
-    assert lr.validate(out) == []
+    assert lerobot_fmt.validate(out) == []
     check_against_store(out, store)
 
 

@@ -1,4 +1,5 @@
 """Publish operations: parallel determinism, append, merge, resume, bad input, validate, load."""
+# ruff: noqa: F811  (the `store` fixture is imported from test_publish_lerobot_interop and named by the tests)
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from typer.testing import CliRunner
 import ltdata
 from ltdata.errors import LtdataError
 from ltdata.executor import LocalExecutor
-from ltdata.formats import lerobot as lr
+from ltdata.formats import lerobot as lerobot_fmt
 from ltdata.stages.publish import publish
 
 from .conftest import small_pipeline
@@ -49,7 +50,7 @@ def test_append_then_merge(store, tmp_path):
     report = publish(st.root, out, small_pipeline(), append=True)
     assert report.new_episodes == len(spans) - first.episodes
     assert report.episodes == len(spans)
-    assert lr.validate(out) == []
+    assert lerobot_fmt.validate(out) == []
     check_against_store(out, st)
     again = publish(st.root, out, small_pipeline(), append=True)
     assert again.up_to_date and again.episodes == len(spans)
@@ -59,8 +60,8 @@ def test_append_then_merge(store, tmp_path):
     merged = tmp_path / "merged"
     result = CliRunner().invoke(_app(), ["merge", str(out), str(collect), "--out", str(merged)])
     assert result.exit_code == 0, result.output
-    assert lr.validate(merged) == []
-    info = lr.read_info(merged)
+    assert lerobot_fmt.validate(merged) == []
+    info = lerobot_fmt.read_info(merged)
     assert info["total_episodes"] == len(spans) + st.runs().num_rows
     check_against_store(merged, st)
 
@@ -114,7 +115,7 @@ def test_missing_video_is_rejected_rest_published(store, tmp_path):
     assert all(str(raw_copy) in r.file for r in report.rejects)
     assert report.episodes == len(overlapping_spans(st)) - n_victim
     assert [r for r in st.rejects("publish")] == report.rejects
-    assert lr.validate(tmp_path / "ds") == []
+    assert lerobot_fmt.validate(tmp_path / "ds") == []
     assert Path(src.path).exists()
 
 
@@ -159,16 +160,16 @@ def _corrupt(published: Path, tmp_path: Path, how) -> Path:
 
 
 def _edit_episodes(root: Path, fn) -> None:
-    path = root / lr.EPISODES_PATH.format(chunk_index=0, file_index=0)
+    path = root / lerobot_fmt.EPISODES_PATH.format(chunk_index=0, file_index=0)
     rows = pq.read_table(path).to_pylist()
     fn(rows)
     pq.write_table(pa.Table.from_pylist(rows, schema=pq.read_schema(path)), path)
 
 
 def _edit_info(root: Path, **kw) -> None:
-    info = json.loads((root / lr.INFO_PATH).read_text())
+    info = json.loads((root / lerobot_fmt.INFO_PATH).read_text())
     info.update(kw)
-    (root / lr.INFO_PATH).write_text(json.dumps(info))
+    (root / lerobot_fmt.INFO_PATH).write_text(json.dumps(info))
 
 
 def _shorten_video(root: Path) -> None:
@@ -189,7 +190,7 @@ def _shorten_video(root: Path) -> None:
 
 
 def _bad_timestamps(root: Path) -> None:
-    path = root / lr.DATA_PATH.format(chunk_index=0, file_index=0)
+    path = root / lerobot_fmt.DATA_PATH.format(chunk_index=0, file_index=0)
     t = pq.read_table(path)
     ts = t.column("timestamp").to_numpy().copy()
     ts[3] += 0.01
@@ -199,19 +200,23 @@ def _bad_timestamps(root: Path) -> None:
 
 @pytest.mark.parametrize("how, check", [
     (lambda r: _edit_info(r, total_frames=1), "info"),
-    (lambda r: _edit_episodes(r, lambda rows: rows[1].update({"dataset_from_index": rows[1]["dataset_from_index"] + 1})), "offsets"),
+    (lambda r: _edit_episodes(
+        r, lambda rows: rows[1].update({"dataset_from_index": rows[1]["dataset_from_index"] + 1})), "offsets"),
     (lambda r: _edit_episodes(r, lambda rows: rows[0].update({
-        "videos/observation.images.main/from_timestamp": rows[0]["videos/observation.images.main/from_timestamp"] + 0.05,
-        "videos/observation.images.main/to_timestamp": rows[0]["videos/observation.images.main/to_timestamp"] + 0.05})), "video"),
+        "videos/observation.images.main/from_timestamp":
+            rows[0]["videos/observation.images.main/from_timestamp"] + 0.05,
+        "videos/observation.images.main/to_timestamp":
+            rows[0]["videos/observation.images.main/to_timestamp"] + 0.05})), "video"),
     (_shorten_video, "video"),
     (_bad_timestamps, "timestamp"),
-    (lambda r: (r / lr.TASKS_PATH).unlink(), "layout"),
-    (lambda r: (r / lr.STATS_PATH).write_text(json.dumps({"observation.state": {"min": [0], "max": [1, 2], "mean": [0, 0], "std": [1, 1]}})), "stats"),
+    (lambda r: (r / lerobot_fmt.TASKS_PATH).unlink(), "layout"),
+    (lambda r: (r / lerobot_fmt.STATS_PATH).write_text(json.dumps(
+        {"observation.state": {"min": [0], "max": [1, 2], "mean": [0, 0], "std": [1, 1]}})), "stats"),
 ])
 def test_validate_catches_corruption(published, tmp_path, how, check):
-    assert lr.validate(published) == []
+    assert lerobot_fmt.validate(published) == []
     bad = _corrupt(published, tmp_path, how)
-    problems = lr.validate(bad)
+    problems = lerobot_fmt.validate(bad)
     assert problems and check in {p.check for p in problems}, problems
     result = CliRunner().invoke(_app(), ["validate", str(bad)])
     assert result.exit_code == 1
@@ -221,13 +226,14 @@ def test_load_store_and_dataset_agree(store, published):
     s, d = ltdata.load(store.root), ltdata.load(published)
     assert (s.kind, d.kind) == ("store", "lerobot")
     assert sorted(s.instructions) == sorted(d.instructions)
-    side = lr.read_sidecar(published).to_pylist()
+    side = lerobot_fmt.read_sidecar(published).to_pylist()
     keys = [f"{r['source_episode_id']}-{r['run']}-{r['first_step']}" for r in side]
     ep_d = d[0]
     i_s = [f"{e.info['episode_id']}-{e.info['run']}-{e.info['first_step']}" for e in s].index(keys[0])
     ep_s = s[i_s]
     assert ep_s.instruction == ep_d.instruction and ep_s.length == ep_d.length
-    np.testing.assert_array_equal(ep_s.columns["observation.state"].astype(np.float32), ep_d.columns["observation.state"])
+    np.testing.assert_array_equal(ep_s.columns["observation.state"].astype(np.float32),
+                                  ep_d.columns["observation.state"])
     a, b = ep_s.frames("main")[2], ep_d.frames("main")[2]
     assert a.shape == b.shape == (180, 320, 3)
     mse = np.mean((a.astype(float) - b.astype(float)) ** 2)
@@ -238,7 +244,8 @@ def test_load_store_and_dataset_agree(store, published):
 
 
 def test_lanes_put_episodes_that_share_no_step_on_one_encoder():
-    from ltdata.stages.publish import PlannedEpisode, lanes
+    from ltdata.formats.lerobot import lanes
+    from ltdata.formats.plan import PlannedEpisode
 
     def ep(run, a, b):
         return PlannedEpisode(f"{run}-{a}-{b}", "e", run, a, b, "t", "train")
@@ -251,13 +258,13 @@ def test_lanes_put_episodes_that_share_no_step_on_one_encoder():
 
 def test_odd_length_episodes_back_to_back_in_one_piece_read_back_exactly(store, tmp_path, monkeypatch):
     started = []
-    real_init = lr.VideoPiece.__init__
+    real_init = lerobot_fmt.VideoPiece.__init__
 
     def counting_init(self, *args, **kwargs):
         started.append(args[0])
         real_init(self, *args, **kwargs)
 
-    monkeypatch.setattr(lr.VideoPiece, "__init__", counting_init)  # one worker: the pieces are made in-process
+    monkeypatch.setattr(lerobot_fmt.VideoPiece, "__init__", counting_init)  # one worker: the pieces are made in-process
     st = copy_store(store, tmp_path / "store")
     spans = []
     for r in st.runs().to_pylist():  # consecutive segments of 3, 5, 4, ... steps: one lane, keyframes at odd frames
@@ -271,5 +278,5 @@ def test_odd_length_episodes_back_to_back_in_one_piece_read_back_exactly(store, 
     report = publish(st.root, out, small_pipeline(), executor=LocalExecutor(1))
     assert report.episodes == len(spans) > 6
     assert len(started) == st.episodes().num_rows  # one encoder per store episode, not one per output episode
-    assert lr.validate(out, decode=True) == []
+    assert lerobot_fmt.validate(out, decode=True) == []
     check_against_store(out, st)

@@ -3,6 +3,7 @@ generic Open-X mappings, bad input, and store -> LeRobot of imported data."""
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 from pathlib import Path
@@ -12,6 +13,7 @@ import pytest
 
 from ltdata.config import apply_overrides
 from ltdata.errors import LtdataError
+from ltdata.executor import LocalExecutor
 from ltdata.frames import read_frames
 from ltdata.store import Store
 
@@ -35,7 +37,8 @@ def jpeg(rgb: np.ndarray) -> bytes:
 def frame(seed: int, h: int = H, w: int = W) -> np.ndarray:
     """A smooth picture (JPEG-friendly) that differs per seed."""
     y, x = np.mgrid[0:h, 0:w]
-    return np.stack([(x * 3 + seed * 17) % 256, (y * 5 + seed * 31) % 256, ((x + y) * 2 + seed) % 256], -1).astype(np.uint8)
+    channels = [(x * 3 + seed * 17) % 256, (y * 5 + seed * 31) % 256, ((x + y) * 2 + seed) % 256]
+    return np.stack(channels, -1).astype(np.uint8)
 
 
 def instruction_bytes(text: str) -> np.ndarray:
@@ -88,8 +91,7 @@ class LanguageTableFixture(tfds.core.GeneratorBasedBuilder):
         return {"train": self._generate_examples()}
 
     def _generate_examples(self):
-        for i, ep in enumerate(self.EPISODES):
-            yield i, ep
+        yield from enumerate(self.EPISODES)
 
 
 def build_language_table(data_dir: Path, episodes: list[dict]) -> Path:
@@ -119,8 +121,8 @@ def test_import_public_language_table(lt_public, tmp_path):
         eff = np.stack([s["observation"]["effector_translation"] for s in ep["steps"]])
         tgt = np.stack([s["observation"]["effector_target_translation"] for s in ep["steps"]])
         act = np.stack([s["action"] for s in ep["steps"]])
-        np.testing.assert_array_equal(np.stack(steps.column("effector_translation").to_numpy(zero_copy_only=False)), eff)
-        np.testing.assert_array_equal(np.stack(steps.column("effector_target_translation").to_numpy(zero_copy_only=False)), tgt)
+        for col, values in (("effector_translation", eff), ("effector_target_translation", tgt)):
+            np.testing.assert_array_equal(np.stack(steps.column(col).to_numpy(zero_copy_only=False)), values)
         np.testing.assert_array_equal(np.stack(steps.column("action").to_numpy(zero_copy_only=False)), act)
         assert steps.column("step").to_pylist() == list(range(n))
         assert steps.column("time_ns").to_pylist() == [i * 200_000_000 for i in range(n)]  # 5 Hz pipeline
@@ -135,7 +137,8 @@ def test_import_public_language_table(lt_public, tmp_path):
         assert (seg["first_step"], seg["last_step"], seg["instruction_raw"]) == (0, n - 1, text)
         assert seg["instruction"] == text.replace(".", "").replace("  ", " ")  # the paper's cleaning rule
         meta = store.episode_meta(eid)
-        assert meta["rlds"] == {"reward_sum": 1.0, "is_terminal": True}
+        assert meta["rlds"] == {"reward_sum": 1.0, "is_terminal": True, "reward": [0.0] * (n - 1) + [1.0],
+                                "is_terminal_steps": [False] * (n - 1) + [True]}
 
 
 def test_import_is_idempotent_and_keeps_other_episodes(lt_public, tmp_path):
@@ -182,7 +185,8 @@ def test_open_x_mapping(tmp_path):
 
         def _generate_examples(self):
             for k in range(2):
-                yield k, {"steps": [{"observation": {"image": jpeg(frame(k + i)), "state": np.arange(7, dtype=np.float32) + i},
+                yield k, {"steps": [{"observation": {"image": jpeg(frame(k + i)),
+                                                     "state": np.arange(7, dtype=np.float32) + i},
                                      "action": np.full(7, 0.01 * i, np.float32),
                                      "language_instruction": "pick up the cup" if i < 2 else "put it down"}
                                     for i in range(4)],
@@ -201,7 +205,8 @@ def test_open_x_mapping(tmp_path):
     eff = np.stack(store.steps("train-000000").column("effector_translation").to_numpy(zero_copy_only=False))
     np.testing.assert_array_equal(eff, np.array([[2, 3], [3, 4], [4, 5], [5, 6]], np.float64))
     segs = store.segments().to_pylist()
-    assert [(s["first_step"], s["last_step"], s["instruction"]) for s in segs[:2]] == [(0, 1, "pick up the cup"), (2, 3, "put it down")]
+    assert [(s["first_step"], s["last_step"], s["instruction"]) for s in segs[:2]] == [
+        (0, 1, "pick up the cup"), (2, 3, "put it down")]
 
 
 # ---------------------------------------------------------------------------- bad input
@@ -217,7 +222,8 @@ def test_not_a_tfds_directory(tmp_path):
 def test_missing_feature_names_the_key(lt_public, tmp_path):
     ds_dir, _ = lt_public
     pipe = apply_overrides(small_pipeline(), {"rlds_import.action": "observation/velocity"})
-    with pytest.raises(LtdataError, match=r"features.json: no step feature 'observation/velocity'.*rlds_import\]\.action"):
+    with pytest.raises(LtdataError,
+                       match=r"features.json: no step feature 'observation/velocity'.*rlds_import\]\.action"):
         import_rlds(ds_dir, tmp_path / "store", pipe)
     pipe = apply_overrides(small_pipeline(), {"rlds_import.action_dims": [0, 5]})
     with pytest.raises(LtdataError, match="action_dims"):
@@ -234,24 +240,37 @@ def test_bad_episodes_are_rejected_and_counted(tmp_path):
     for s in bad_utf8["steps"]:
         s["observation"]["instruction"] = raw
     dup = lt_episode(0, 3)  # same id (and values) as `good`: whichever TFDS' shuffle puts second is rejected
-    ds_dir = build_language_table(tmp_path / "tfds", [good, wrong_size, bad_utf8, dup])
+    nan_reward = lt_episode(3, 3)
+    nan_reward["steps"][1]["reward"] = float("nan")  # would be published back as it is
+    ds_dir = build_language_table(tmp_path / "tfds", [good, wrong_size, bad_utf8, dup, nan_reward])
     report = import_rlds(ds_dir, tmp_path / "store", small_pipeline())
-    assert (report.episodes_read, report.episodes, report.rejected_episodes) == (4, 1, 3)
+    assert (report.episodes_read, report.episodes, report.rejected_episodes) == (5, 1, 4)
     by_id = {r.record.split()[1]: r for r in report.rejects}  # record: "<split>[<index>] <episode id> [step i]"
     assert sorted((eid, r.reason) for eid, r in by_id.items()) == [
-        ("lt-0", "duplicate_episode"), ("lt-1", "bad_feature"), ("lt-2", "bad_feature")]
+        ("lt-0", "duplicate_episode"), ("lt-1", "bad_feature"), ("lt-2", "bad_feature"), ("lt-3", "non_finite")]
+    assert by_id["lt-3"].record.endswith("step 1") and "reward" in by_id["lt-3"].message
     assert "32x18" in by_id["lt-1"].message and by_id["lt-1"].record.endswith("step 1")
     assert "not UTF-8" in by_id["lt-2"].message
     store = Store.open(tmp_path / "store")
-    assert store.episode_ids() == ["lt-0"] and len(store.rejects("ingest_rlds")) == 3
+    assert store.episode_ids() == ["lt-0"] and len(store.rejects("ingest-rlds")) == 4
     with pytest.raises(LtdataError, match="--strict"):
         import_rlds(ds_dir, tmp_path / "store2", small_pipeline(), strict=True)
+    # --workers 2: one task per episode in worker processes, kept or rejected in read order: the same store
+    two = import_rlds(ds_dir, tmp_path / "two", small_pipeline(), executor=LocalExecutor(2))
+    assert [r.to_dict() for r in two.rejects] == [r.to_dict() for r in report.rejects]
+    assert _digest(tmp_path / "two") == _digest(tmp_path / "store")
+    assert not [p for p in (tmp_path / "two" / "episodes").iterdir() if p.name.startswith(".")]  # no temp dir left
+
+
+def _digest(root: Path) -> dict[str, str]:
+    """sha256 of every file of a store but its info and lock (they name the store's own path and owner)."""
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name not in ("store.json", ".lock") and not p.name.startswith(".")}
 
 
 def test_cli_ingest_from_rlds(lt_public, tmp_path):
-    from typer.testing import CliRunner
-
     from ltdata_cli.main import app
+    from typer.testing import CliRunner
 
     ds_dir, _ = lt_public
     res = CliRunner().invoke(app, ["ingest", "--from", "rlds", str(ds_dir.parent.parent), "--out", str(tmp_path / "s"),

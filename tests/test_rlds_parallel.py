@@ -93,10 +93,11 @@ def test_an_episode_the_format_cannot_hold_is_rejected_alone(lt_store, tmp_path)
     shutil.copytree(lt_store, store_dir)
     segs = pq.read_table(store_dir / "segments.parquet")
     extra = segs.slice(0, 1).to_pylist()[0]
-    long_text = "push the block " + "very " * 120 + "far left"  # > 512 UTF-8 bytes: observation/instruction cannot hold it
+    long_text = "push the block " + "very " * 120 + "far left"  # > 512 UTF-8 bytes: more than observation/instruction
     long_id = extra["segment_id"] + "-long"
     extra.update(segment_id=long_id, instruction=long_text, instruction_raw=long_text)
-    pq.write_table(pa.concat_tables([segs, pa.Table.from_pylist([extra], schema=segs.schema)]), store_dir / "segments.parquet")
+    pq.write_table(pa.concat_tables([segs, pa.Table.from_pylist([extra], schema=segs.schema)]),
+                   store_dir / "segments.parquet")
 
     rep = publish(store_dir, tmp_path / "out", _pipeline(), fmt="rlds", executor=LocalExecutor(2))
     assert (rep.episodes, rep.frames) == (3, 12)  # the long one's source still publishes its other segment

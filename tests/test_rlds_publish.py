@@ -34,8 +34,9 @@ def _episode(i: int) -> rlds.RldsEpisode:
     vectors = {"effector_translation": rng.normal(size=(n, 2)), "effector_target_translation": rng.normal(size=(n, 2)),
                "action": rng.normal(size=(n, 2))}
     texts = [f"push block {i} left"] * (n - 1) + ["ünïcode ok"]
-    return rlds.RldsEpisode("train" if i % 3 else "validation", {"rgb": np.stack([frame(10 * i + k) for k in range(n)])},
-                            vectors, texts, terminal=i % 2 == 0,
+    return rlds.RldsEpisode("train" if i % 3 else "validation",
+                            {"rgb": np.stack([frame(10 * i + k) for k in range(n)])},
+                            vectors, texts, completed=i % 2 == 0,
                             metadata={"episode_id": f"ep{i}", "source_episode_id": f"src{i}", "run": i, "first_step": 3,
                                       "last_step": 3 + n - 1, "annotator": "ann", "latency_s": 0.08})
 
@@ -59,11 +60,12 @@ def _check_episode(ep: dict, want: rlds.RldsEpisode) -> None:
     assert steps["observation"]["rgb"].shape == (n, H, W, 3)
     assert np.abs(steps["observation"]["rgb"].astype(int) - frames.astype(int)).mean() < 6  # JPEG (q95, 4:2:0)
     for k in range(n):
-        text = bytes(steps["observation"]["instruction"][k][steps["observation"]["instruction"][k] > 0].astype(np.uint8))
+        codes = steps["observation"]["instruction"][k]
+        text = bytes(codes[codes > 0].astype(np.uint8))
         assert text.decode() == want.instructions[k]
         lang = steps["language_instruction"][k]
         assert (lang.decode() if isinstance(lang, bytes) else lang) == want.instructions[k]
-    flags = rlds.step_flags(n, want.terminal)
+    flags = rlds.step_flags(n, want.completed)
     for k, v in flags.items():
         np.testing.assert_array_equal(np.asarray(steps[k]), v)
     meta = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in ep["episode_metadata"].items()}
@@ -77,7 +79,8 @@ def _batched(ds) -> list[dict]:
     for ep in ds:
         n = int(ep["steps"].cardinality()) if int(ep["steps"].cardinality()) > 0 else 10_000
         steps = next(iter(tfds.as_numpy(ep["steps"].batch(n))))
-        out.append({"steps": steps, "episode_metadata": tfds.as_numpy(ep["episode_metadata"])})
+        out.append({"steps": steps, "episode_metadata": tfds.as_numpy(ep["episode_metadata"]),
+                    "episode_id": tfds.as_numpy(ep["episode_id"])})
     return out
 
 
@@ -113,8 +116,9 @@ def test_tfds_loads_every_value(written):
             for g, w in zip(got, eps):  # written in input order
                 _check_episode(g, w)
     skip = {"steps": {"observation": {"rgb": tfds.decode.SkipDecoding()}}}
-    for ep, w in zip(_batched(b1.as_dataset(split="train", shuffle_files=False, decoders=skip, read_config=IN_ORDER)), by_split["train"]):
-        assert list(ep["steps"]["observation"]["rgb"]) == [rlds.encode_jpeg(f) for f in w.images["rgb"]]  # the exact JPEGs
+    raw = b1.as_dataset(split="train", shuffle_files=False, decoders=skip, read_config=IN_ORDER)
+    for ep, w in zip(_batched(raw), by_split["train"]):
+        assert list(ep["steps"]["observation"]["rgb"]) == [rlds.encode_jpeg(f) for f in w.images["rgb"]]  # exact JPEGs
 
 
 def test_array_record_variant_reads_without_tf_data(tmp_path):
@@ -129,7 +133,8 @@ def test_array_record_variant_reads_without_tf_data(tmp_path):
         ep = source[k]
         steps = ep["steps"]
         if not isinstance(steps, dict):  # a sequence of step dicts
-            steps = {"observation": {key: np.stack([s["observation"][key] for s in steps]) for key in steps[0]["observation"]},
+            steps = {"observation": {key: np.stack([s["observation"][key] for s in steps])
+                                     for key in steps[0]["observation"]},
                      **{key: np.stack([s[key] for s in steps]) for key in steps[0] if key != "observation"}}
         _check_episode({"steps": steps, "episode_metadata": ep["episode_metadata"]}, w)
 
@@ -156,12 +161,14 @@ def test_writer_rejects_bad_values():
 
 
 def test_step_conventions():
-    f = rlds.step_flags(3, terminal=True)
+    f = rlds.step_flags(3, completed=True)  # a hindsight segment: completed, but cut from play (not terminal)
     assert f["is_first"].tolist() == [True, False, False] and f["is_last"].tolist() == [False, False, True]
-    assert f["is_terminal"].tolist() == [False, False, True] and f["reward"].tolist() == [0, 0, 1]
-    f = rlds.step_flags(2, terminal=False)  # a collect run is truncated, not finished
+    assert f["is_terminal"].tolist() == [False, False, False] and f["reward"].tolist() == [0, 0, 1]
+    f = rlds.step_flags(2, completed=False)  # a collect run is truncated, not finished
     assert f["is_terminal"].tolist() == [False, False] and f["reward"].tolist() == [0, 0]
     assert f["discount"].tolist() == [1, 1]
+    f = rlds.step_flags(3, True, reward=np.array([0, 0.5, 0]), is_terminal=np.array([0, 0, 1]))  # as imported
+    assert f["reward"].tolist() == [0, 0.5, 0] and f["is_terminal"].tolist() == [False, False, True]
 
 
 # ---------------------------------------------------------------------------- the publish stage
@@ -196,13 +203,17 @@ def test_publish_segments_then_import_round_trip(lt_store, tmp_path):
     for ep in got:
         meta = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in ep["episode_metadata"].items()}
         seg = segs[meta["episode_id"]]
-        assert (meta["source_episode_id"], meta["first_step"], meta["last_step"]) == (seg["episode_id"], seg["first_step"], seg["last_step"])
+        assert (meta["source_episode_id"], meta["first_step"], meta["last_step"]) == (
+            seg["episode_id"], seg["first_step"], seg["last_step"])
         assert meta["annotator"] == "rlds" and meta["instruction_raw"] == seg["instruction_raw"]
         steps = store.steps(seg["episode_id"])
         np.testing.assert_array_equal(ep["steps"]["action"],
                                       np.stack(steps.column("action").to_numpy(zero_copy_only=False)).astype(np.float32))
         assert {s.decode() for s in ep["steps"]["language_instruction"]} == {seg["instruction"]}
-        assert ep["steps"]["is_terminal"].tolist()[-1] and ep["steps"]["reward"].tolist()[-1] == 1.0
+        # imported from a Language-Table fixture whose last steps are terminal with reward 1: kept as imported
+        assert ep["steps"]["is_terminal"].tolist() == [False] * (len(steps) - 1) + [True]
+        assert ep["steps"]["reward"].tolist() == [0.0] * (len(steps) - 1) + [1.0]
+        assert ep["episode_id"].decode() == meta["episode_id"]  # top-level, as Language-Table has it
 
     # store -> RLDS -> store: same steps and instructions, images within JPEG tolerance
     back = import_rlds(tmp_path / "rlds", tmp_path / "store2", small_pipeline())
@@ -224,9 +235,8 @@ def test_publish_segments_then_import_round_trip(lt_store, tmp_path):
 
 
 def test_publish_collect_layout_array_record_cli(lt_store, tmp_path):
-    from typer.testing import CliRunner
-
     from ltdata_cli.main import app
+    from typer.testing import CliRunner
 
     res = CliRunner().invoke(app, ["publish", str(lt_store), "--out", str(tmp_path / "ar"), "--format", "rlds",
                                    "--format-variant", "array_record", "--layout", "collect", "--json", "--image-size",
@@ -238,10 +248,13 @@ def test_publish_collect_layout_array_record_cli(lt_store, tmp_path):
     ep = source[0]
     steps = ep["steps"]
     flags = [s["is_terminal"] for s in steps] if not isinstance(steps, dict) else list(steps["is_terminal"])
-    assert not any(flags)  # whole runs are truncated play, not finished tasks
-    langs = [s["language_instruction"] for s in steps] if not isinstance(steps, dict) else list(steps["language_instruction"])
-    assert len({bytes(x) if not isinstance(x, str) else x.encode() for x in langs}) == 1  # one labeled segment covers the run
-    res = CliRunner().invoke(app, ["publish", str(lt_store), "--out", str(tmp_path / "ar"), "--format", "rlds", "--append"])
+    assert [bool(f) for f in flags] == [False] * (len(flags) - 1) + [True]  # the imported flags, kept
+    langs = ([s["language_instruction"] for s in steps] if not isinstance(steps, dict)
+             else list(steps["language_instruction"]))
+    # one labeled segment covers the run
+    assert len({bytes(x) if not isinstance(x, str) else x.encode() for x in langs}) == 1
+    res = CliRunner().invoke(app, ["publish", str(lt_store), "--out", str(tmp_path / "ar"), "--format", "rlds",
+                                   "--append"])
     assert res.exit_code == 2 and "--append is not supported" in res.output
 
 
@@ -252,3 +265,47 @@ def test_not_a_dataset_errors(tmp_path):
     (tmp_path / "x" / "1.0.0" / "dataset_info.json").write_text("{}")
     with pytest.raises(LtdataError, match="features.json"):
         rlds.open_builder(tmp_path)
+
+
+def _flags_by_id(data_dir: Path, name: str) -> dict[str, dict]:
+    """Top-level episode_id -> (split, is_terminal, reward, metadata split) of every episode of every split."""
+    builder = tfds.builder(name, data_dir=str(data_dir))
+    out = {}
+    for split in builder.info.splits:
+        for ep in _batched(builder.as_dataset(split=split, shuffle_files=False, read_config=IN_ORDER)):
+            out[ep["episode_id"].decode()] = {
+                "split": split, "meta_split": ep["episode_metadata"]["split"].decode(),
+                "is_terminal": ep["steps"]["is_terminal"].tolist(), "reward": ep["steps"]["reward"].tolist()}
+    return out
+
+
+def test_import_then_publish_keeps_imported_flags_ids_and_uses_val(tmp_path):
+    """Non-terminal imported episodes stay non-terminal with their rewards; episode_id is top-level; the
+    validation split is named `val` (Open-X), and an import asking for the old `validation` name reads it."""
+    from ltdata.stages.publish import publish
+
+    eps = [lt_episode(k, n) for k, n in enumerate((4, 3, 5))]
+    for ep in eps[:2]:  # play, truncated: no terminal step, no reward
+        for s in ep["steps"]:
+            s["is_terminal"], s["reward"] = False, 0.0
+    eps[2]["steps"][1]["reward"] = 0.5  # a reward before the end
+    want = {ep["episode_id"]: ([s["is_terminal"] for s in ep["steps"]], [s["reward"] for s in ep["steps"]])
+            for ep in eps}
+    ds_dir = build_language_table(tmp_path / "tfds", eps)
+    import_rlds(ds_dir, tmp_path / "store", small_pipeline())
+    pipe = _pub_pipeline(**{"publish.validation_share": 0.2, "rlds.name": "lt_flags"})  # lt-0 alone below 0.2
+    publish(tmp_path / "store", tmp_path / "out", pipe, fmt="rlds")
+    got = _flags_by_id(tmp_path / "out", "lt_flags")
+    segs = {s["segment_id"]: s["episode_id"] for s in Store.open(tmp_path / "store").segments().to_pylist()}
+    assert sorted(segs) == sorted(got)
+    for key, g in got.items():
+        assert (g["is_terminal"], g["reward"]) == want[segs[key]], key
+        assert g["split"] == g["meta_split"] == ("val" if segs[key] == "lt-0" else "train")
+
+    # the published dataset imported back (naming the old split name) and published again: still the same
+    back = import_rlds(tmp_path / "out", tmp_path / "store2",
+                       small_pipeline(**{"rlds_import.splits": ["train", "validation"]}))
+    assert back.episodes == 3
+    publish(tmp_path / "store2", tmp_path / "out2", _pub_pipeline(**{"rlds.name": "lt_flags"}), fmt="rlds")
+    again = _flags_by_id(tmp_path / "out2", "lt_flags")
+    assert sorted((g["is_terminal"], g["reward"]) for g in again.values()) == sorted(want.values())

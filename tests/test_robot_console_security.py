@@ -69,7 +69,7 @@ def raw(web: WebConsole, request: bytes, pause_s: float = 0.0, tail: bytes = b""
         while True:
             try:
                 chunk = s.recv(65536)
-            except (socket.timeout, ConnectionResetError):
+            except (TimeoutError, ConnectionResetError):
                 break
             if not chunk:
                 break

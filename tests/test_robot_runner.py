@@ -11,8 +11,10 @@ import time
 import numpy as np
 import pytest
 
-from ltdata.robot.runner import EventLog, RobotRunner, Session
+from ltdata.robot.events import EventLog
+from ltdata.robot.runner import RobotRunner
 from ltdata.robot.safety import HIGH, LOW, SafetyConfig, gate
+from ltdata.robot.session import Session
 from ltdata.robot.sim_arm import SimArm, SimConfig, SimWorld
 from ltdata.robot.timebase import now_ns
 

@@ -11,12 +11,12 @@ import time
 
 import numpy as np
 import pytest
+from ltdata_cli.main import app
 from typer.testing import CliRunner
 
 from ltdata.errors import UsageError
 from ltdata.robot.safety import SafetyConfig
 from ltdata.robot.setup import RunSpec, run_session
-from ltdata_cli.main import app
 
 from .robot_fakes import FakeXArmAPI, wait_for, xarm_session
 

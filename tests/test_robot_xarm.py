@@ -8,7 +8,9 @@ import time
 
 import numpy as np
 
-from ltdata.robot.runner import EventLog, RobotRunner, Session
+from ltdata.robot.events import EventLog
+from ltdata.robot.runner import RobotRunner
+from ltdata.robot.session import Session
 from ltdata.robot.xarm import STREAM_MODE, XArm, XArmConfig
 
 from .robot_fakes import NOT_CONNECTED, SAFETY_BOUNDARY, ConstantPolicy, FakeXArmAPI, FilmedCamera
@@ -29,7 +31,8 @@ def _arm(**kw) -> tuple[XArm, FakeXArmAPI]:
 def test_start_enables_mode7_and_streams_replacing_targets():
     arm, fake = _arm()
     try:
-        assert fake.mode == STREAM_MODE and fake.enabled and fake.calls[:3] == ["motion_enable", "set_mode", "set_state"]
+        assert fake.mode == STREAM_MODE and fake.enabled
+        assert fake.calls[:3] == ["motion_enable", "set_mode", "set_state"]
         assert arm.state().ready and np.allclose(arm.state().effector, [0.35, 0.0])
         assert arm.send_target(np.array([0.40, 0.05])) == 0
         assert arm.send_target(np.array([0.36, -0.02])) == 0  # replaces the first before it is reached

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from ltdata.errors import LtdataError
 from ltdata.policy.protocol import Policy, RateMismatchError
 from ltdata.schema import EFFECTOR_TARGET, SIM_RGB
-from ltdata.sim.evaluate import EpisodeResult, EvalConfig, bootstrap_interval, evaluate, wilson_interval
+from ltdata.sim.evaluate import EvalConfig, EvalEpisode, bootstrap_interval, evaluate, wilson_interval
 
 
 class StandStill:
@@ -45,7 +45,8 @@ def still_5hz(env, seed):
 def test_custom_policy_follows_protocol():
     assert isinstance(StandStill(), Policy)
     policy = StandStill(keys=(SIM_RGB, EFFECTOR_TARGET.sim))
-    report = evaluate(EvalConfig(families=("block2block",), episodes=1, max_steps=3), policy_factory=lambda env, seed: policy)
+    report = evaluate(EvalConfig(families=("block2block",), episodes=1, max_steps=3),
+                      policy_factory=lambda env, seed: policy)
     assert report.families[0].successes == 0 and report.episodes[0].steps == 3
     assert report.episodes[0].path_length == 0.0
     assert policy.seen and all(s == {SIM_RGB, EFFECTOR_TARGET.sim} for s in policy.seen)  # only what it asked for
@@ -59,7 +60,8 @@ def test_rate_mismatch_is_refused():
 
 
 def test_oracle_on_fixed_seeds():
-    cfg = EvalConfig(policy="oracle", families=("block2block", "block2relativelocation", "point2block"), episodes=3, max_steps=120)
+    cfg = EvalConfig(policy="oracle", families=("block2block", "block2relativelocation", "point2block"), episodes=3,
+                     max_steps=120)
     report = evaluate(cfg)
     for fam in report.families:
         assert fam.success_rate == 1.0, fam
@@ -85,11 +87,11 @@ def test_statistics():
     v = np.array([0.0, 1.0] * 20)
     a, b = bootstrap_interval(v, seed=1)
     assert a < 0.5 < b and (a, b) == bootstrap_interval(v, seed=1)
-    win = EpisodeResult("block2block", 0, 0, "c", "t", True, 10, path_length=0.5, shortest_path=0.4)
+    win = EvalEpisode("block2block", 0, 0, "c", "t", True, 10, path_length=0.5, shortest_path=0.4)
     assert win.spl == pytest.approx(0.8)
-    assert EpisodeResult("block2block", 0, 0, "c", "t", False, 10, 0.5, 0.4).spl == 0.0
+    assert EvalEpisode("block2block", 0, 0, "c", "t", False, 10, 0.5, 0.4).spl == 0.0
     # A path shorter than l (cannot happen for a true lower bound) counts as 1, never above.
-    assert EpisodeResult("block2block", 0, 0, "c", "t", True, 10, 0.3, 0.4).spl == 1.0
+    assert EvalEpisode("block2block", 0, 0, "c", "t", True, 10, 0.3, 0.4).spl == 1.0
 
 
 def test_cli_eval_and_conditions(tmp_path):
@@ -99,7 +101,8 @@ def test_cli_eval_and_conditions(tmp_path):
     res = runner.invoke(app, ["eval", "--list-conditions"])
     assert res.exit_code == 0 and len(res.stdout.strip().splitlines()) == 696
     out = tmp_path / "report.json"
-    res = runner.invoke(app, ["eval", "--policy", "oracle", "--families", "point2block", "--episodes", "2", "--max-steps", "10",
+    res = runner.invoke(app, ["eval", "--policy", "oracle", "--families", "point2block", "--episodes", "2",
+                              "--max-steps", "10",
                               "--json", "--out", str(out), "--video-dir", str(tmp_path / "videos")])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)

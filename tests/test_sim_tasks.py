@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ltdata.errors import LtdataError
 from ltdata.sim import constants as C
 from ltdata.sim.blocks import SHAPES, block_mesh
 from ltdata.sim.instructions import decode_instruction, encode_instruction, generate, phrasings
 from ltdata.sim.state import SimState
 from ltdata.sim.tasks import Condition, Task, conditions, sample_task, side_points
-from ltdata.errors import LtdataError
 
 A, B, N = "red_moon", "blue_cube", "green_star"
 

@@ -9,11 +9,11 @@ import sys
 from pathlib import Path
 
 import pytest
+from ltdata_cli.main import app
 from typer.testing import CliRunner
 
 from ltdata.policy.metrics import read_metrics
 from ltdata.policy.train import Trainer, train
-from ltdata_cli.main import app
 
 from .test_train_loader import toy_dataset  # noqa: F401  (module fixture)
 from .test_train_loop import tiny_config

@@ -14,8 +14,15 @@ import pandas as pd
 import pytest
 
 from ltdata.errors import LtdataError
-from ltdata.policy.loader import (ActionStats, LeRobotDatasetInfo, LoaderConfig, WindowStream, decode_episode,
-                                  make_loader, window_indices)
+from ltdata.policy.loader import (
+    ActionStats,
+    LeRobotDatasetInfo,
+    LoaderConfig,
+    WindowStream,
+    decode_episode,
+    make_loader,
+    window_indices,
+)
 from ltdata.policy.toy_dataset import ToySpec, write_toy_dataset
 
 SIZE = (45, 80)

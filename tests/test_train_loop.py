@@ -188,9 +188,8 @@ def test_train_config_toml_is_strict(tmp_path):
 
 
 def test_cli_train_runs_and_reports(toy_dataset, tmp_path):  # noqa: F811
-    from typer.testing import CliRunner
-
     from ltdata_cli.main import app
+    from typer.testing import CliRunner
 
     conf = tmp_path / "tiny.toml"
     conf.write_text("batch_size = 8\n[model]\nconv_channels = [8, 16, 16, 32]\nd_model = 32\nffn_dim = 32\n"

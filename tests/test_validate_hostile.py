@@ -12,17 +12,17 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from ltdata_cli.main import app
 from typer.testing import CliRunner
 
-from ltdata.formats import lerobot as lr
+from ltdata.formats import lerobot as lerobot_fmt
 from ltdata.store import hash_file
-from ltdata_cli.main import app
 
 from .test_publish_lerobot_interop import store  # noqa: F401
 
 os.environ["HF_HUB_OFFLINE"] = "1"
-DATA0 = lr.DATA_PATH.format(chunk_index=0, file_index=0)
-EPISODES0 = lr.EPISODES_PATH.format(chunk_index=0, file_index=0)
+DATA0 = lerobot_fmt.DATA_PATH.format(chunk_index=0, file_index=0)
+EPISODES0 = lerobot_fmt.EPISODES_PATH.format(chunk_index=0, file_index=0)
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def good(store, tmp_path_factory) -> Path:  # noqa: F811
     out = tmp_path_factory.mktemp("good") / "ds"
     result = CliRunner().invoke(app, ["publish", str(store.root), "--out", str(out)])
     assert result.exit_code == 0, result.output
-    assert lr.validate(out) == []
+    assert lerobot_fmt.validate(out) == []
     return out
 
 
@@ -39,7 +39,7 @@ def _hashes(root: Path) -> dict[str, str]:
 
 
 def _edit_info(root: Path, **changes) -> None:
-    path = root / lr.INFO_PATH
+    path = root / lerobot_fmt.INFO_PATH
     info = json.loads(path.read_text())
     for key, value in changes.items():
         if value is _DROP:
@@ -50,7 +50,7 @@ def _edit_info(root: Path, **changes) -> None:
 
 
 def _feature_shape(root: Path) -> None:
-    path = root / lr.INFO_PATH
+    path = root / lerobot_fmt.INFO_PATH
     info = json.loads(path.read_text())
     info["features"]["action"]["shape"] = "two"
     path.write_text(json.dumps(info))
@@ -78,7 +78,7 @@ def _three_dim_action(root: Path) -> None:
 
 
 def _stats(root: Path, key: str, stat: str, value) -> None:
-    path = root / lr.STATS_PATH
+    path = root / lerobot_fmt.STATS_PATH
     stats = json.loads(path.read_text())
     stats[key][stat][0] = value
     path.write_text(json.dumps(stats))  # json writes NaN / Infinity literals, as the bug did
@@ -108,15 +108,15 @@ CORRUPTIONS = {
     "missing_data_file": (lambda r: (r / DATA0).unlink(), "layout", "no data/chunk-*/file-*.parquet", True),
     "garbled_data_file": (_garble(DATA0), "layout", "unreadable parquet", True),
     "garbled_episodes_file": (_garble(EPISODES0), "layout", "unreadable parquet", None),
-    "garbled_tasks": (_garble(lr.TASKS_PATH), "layout", "unreadable", None),
-    "info_not_json": (lambda r: (r / lr.INFO_PATH).write_text("{'fps': 5"), "info", "unreadable JSON", None),
-    "info_a_list": (lambda r: (r / lr.INFO_PATH).write_text("[5]"), "info", "not an object", None),
+    "garbled_tasks": (_garble(lerobot_fmt.TASKS_PATH), "layout", "unreadable", None),
+    "info_not_json": (lambda r: (r / lerobot_fmt.INFO_PATH).write_text("{'fps': 5"), "info", "unreadable JSON", None),
+    "info_a_list": (lambda r: (r / lerobot_fmt.INFO_PATH).write_text("[5]"), "info", "not an object", None),
     "feature_shape_not_a_list": (_feature_shape, "features", "shape 'two'", None),
     "fps_a_string": (lambda r: _edit_info(r, fps="5"), "info", "fps is '5'; must be an integer >= 1", None),
     "episodes_without_a_column": (_drop_episode_column, "episodes", "dataset_from_index", None),
 }
 STOCK_NEEDS = {"codebase_version", "total_episodes", "total_frames", "features", "video_path"}  # measured: KeyError
-for _key in lr.INFO_KEYS:
+for _key in lerobot_fmt.INFO_KEYS:
     CORRUPTIONS[f"info_without_{_key}"] = (lambda r, k=_key: _edit_info(r, **{k: _DROP}), "info",
                                            f"required key {_key!r} missing", True if _key in STOCK_NEEDS else None)
 
@@ -140,7 +140,7 @@ def test_validate_and_merge_report_each_corruption(good, tmp_path, name):
     shutil.copytree(good, bad)
     corrupt(bad)
     bad_hashes = _hashes(bad)
-    problems = lr.validate(bad)
+    problems = lerobot_fmt.validate(bad)
     hits = [p for p in problems if p.check == check and words in p.message]
     assert hits, problems
     assert not [p for p in problems if p.check == "unchecked"], problems  # named, not caught by the last resort
@@ -161,17 +161,19 @@ def test_good_dataset_loads_in_stock_lerobot_and_merges(good, tmp_path):
     assert not _stock_fails(good)
     result = CliRunner().invoke(app, ["merge", str(good), str(good), "--out", str(tmp_path / "twice")])
     assert result.exit_code == 0, result.output
-    assert lr.validate(tmp_path / "twice") == []
-    assert lr.read_info(tmp_path / "twice")["total_episodes"] == 2 * lr.read_info(good)["total_episodes"]
+    assert lerobot_fmt.validate(tmp_path / "twice") == []
+    total = lerobot_fmt.read_info(good)["total_episodes"]
+    assert lerobot_fmt.read_info(tmp_path / "twice")["total_episodes"] == 2 * total
 
 
 def test_validate_never_raises_on_any_broken_folder(tmp_path):
     (tmp_path / "empty").mkdir()
     for root in (tmp_path / "empty", tmp_path / "missing"):
-        problems = lr.validate(root)
+        problems = lerobot_fmt.validate(root)
         assert [p.check for p in problems] == ["layout"]
     weird = tmp_path / "weird"
     (weird / "meta").mkdir(parents=True)
-    (weird / lr.INFO_PATH).write_text(json.dumps({**{k: None for k in lr.INFO_KEYS}, "features": {"a": 5}}))
-    problems = lr.validate(weird)
+    info = {**{k: None for k in lerobot_fmt.INFO_KEYS}, "features": {"a": 5}}
+    (weird / lerobot_fmt.INFO_PATH).write_text(json.dumps(info))
+    problems = lerobot_fmt.validate(weird)
     assert {p.check for p in problems} <= {"info", "features"} and len(problems) >= 10

@@ -6,3 +6,10 @@ relabel-join reads), ``video`` serves any frame of an episode as JPEG (keyframe-
 decoded-GOP cache), ``catalog`` reads episodes, steps and sync decisions, ``app`` is the HTTP API
 and ``static/`` the page (plain HTML/JS/CSS, no build step, nothing fetched from elsewhere).
 """
+
+from .._lazy import lazy_exports
+
+_EXPORTS = {"Session": ".app", "annotate_session": ".app", "view_session": ".app", "build_app": ".app",
+            "serve": ".app", "Label": ".labellog", "LabelLog": ".labellog", "FrameReader": ".video"}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

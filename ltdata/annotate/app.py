@@ -17,14 +17,16 @@ POST bodies of bounded size). The API::
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pyarrow as pa
 
 from ..config import AnnotateConfig, LabelsConfig
-from ..errors import InputError, LtdataError, RejectError, UsageError
+from ..errors import InputError, LtdataError, RejectError
+from ..extras import require_extra
 from ..labels.text import clean_with_spec, cleaning_spec
 from ..web.security import BadRequest, json_object
 from .catalog import LeRobotCatalog, StoreCatalog
@@ -176,10 +178,7 @@ def _guarded(fn: Callable[..., Any]) -> Callable[..., Any]:
 
 def build_app(session: Session):
     """The ASGI app (without the guard: `ltdata.web.server.LocalServer` puts it in front)."""
-    try:
-        from starlette.applications import Starlette
-    except ImportError:
-        raise UsageError("ltdata annotate / view need starlette and uvicorn: pip install 'ltdata[web]'") from None
+    Starlette = require_extra("starlette.applications", "web", "ltdata annotate / view").Starlette
     from starlette.responses import FileResponse, Response
     from starlette.routing import Mount, Route
     from starlette.staticfiles import StaticFiles
@@ -190,7 +189,7 @@ def build_app(session: Session):
         if not isinstance(cat, StoreCatalog):
             raise InputError("only a store has sync QA pictures")
         cat.check(eid)
-        path = cat.store.episode_dir(eid) / "sync_qa.png"
+        path = cat.store.episode_files(eid).sync_qa
         if not path.exists():
             raise InputError(f"{path}: no QA picture (ingest ran with QA plots off)")
         return path.read_bytes()
@@ -224,7 +223,7 @@ def annotate_session(store_dir: str | Path, annotator: str, overrides: dict[str,
 
     check_id(annotator, "--annotator")
     store = Store.open(store_dir)
-    pipeline = apply_overrides(parse_pipeline(store.info().pipeline, where=f"{store.root}/store.json"), overrides or {})
+    pipeline = apply_overrides(parse_pipeline(store.info().pipeline, where=str(store.info_path)), overrides or {})
     labels = LabelLog(store.root)
     labels.compact_all()
     return Session(StoreCatalog(store, build_proxies=True), "annotate", annotator, labels, pipeline.annotate,

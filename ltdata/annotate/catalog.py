@@ -22,9 +22,10 @@ import pyarrow.parquet as pq
 
 from .. import schema
 from ..errors import InputError, LtdataError
-from ..formats import lerobot as lr
+from ..formats import lerobot as lerobot_fmt
 from ..ids import check_id
-from ..store import SEGMENTS_FILE, Store
+from ..progress import ProgressEvent
+from ..store import STORE_FILE, Store
 from .video import PROXY_ABOVE_GOP, FrameReader, ProxyCache, RecordReader
 
 OPEN_READERS = 8  # episodes whose decoder stays open
@@ -100,7 +101,7 @@ class StoreCatalog:
 
     def episodes(self) -> list[dict[str, Any]]:
         counts: dict[str, int] = {}
-        path = self.store.root / SEGMENTS_FILE
+        path = self.store.segments_path
         if path.exists():  # only the id column: a store may hold 300k segments
             ids = pq.ParquetFile(path).read(columns=["episode_id"]).column("episode_id")
             counts = {d["values"]: d["counts"] for d in pc.value_counts(ids).to_pylist()}
@@ -184,14 +185,14 @@ class StoreCatalog:
         margins = tol_ms - offsets
         raw = str(row["raw_dir"]).rstrip("/") + "/"
         rejects = [r.to_dict() for r in self.store.rejects() if r.file.startswith(raw) or r.file == raw[:-1]]
-        dropped = [r for r in rejects if r["stage"] == "ingest" and r["record"].startswith("tick ")]
+        dropped = [r for r in rejects if r["stage"] == schema.Stage.INGEST and r["record"].startswith("tick ")]
         return {"camera": cam, "latency": cmeta.get("latency", {}), "clock": cmeta.get("clock", {}),
                 "frame_tolerance_ms": round(tol_ms, 3), "counts": meta.get("counts", {}),
                 "margin_ms": {"min": round(float(margins.min()), 3) if margins.size else None,
                               "median": round(float(np.median(margins)), 3) if margins.size else None,
                               "p05": round(float(np.percentile(margins, 5)), 3) if margins.size else None},
                 "dropped_ticks": dropped, "rejects": rejects,
-                "qa_png": (self.store.episode_dir(episode_id) / "sync_qa.png").exists()}
+                "qa_png": self.store.episode_files(episode_id).sync_qa.exists()}
 
     # -- frames
 
@@ -251,8 +252,10 @@ class StoreCatalog:
             cam = row["primary_camera"]
             try:
                 pts = self.store.frames(eid, cam).column("pts").to_numpy()
-                self.proxies.build(eid, cam, row["fingerprint"], self.store.frame_source(eid, cam), pts,
-                                   progress=lambda f, eid=eid: self._building.__setitem__(eid, round(f, 3)))
+                def shown(event: ProgressEvent, eid: str = eid) -> None:
+                    self._building[eid] = round(event.fraction or 0.0, 3)
+
+                self.proxies.build(eid, cam, row["fingerprint"], self.store.frame_source(eid, cam), pts, progress=shown)
                 self._readers.drop((eid, "source"))
             except (LtdataError, OSError) as exc:  # the source is served instead; the page says why
                 self._failed[eid] = str(exc)
@@ -271,10 +274,10 @@ class LeRobotCatalog:
     def __init__(self, root: Path):
         self.root = Path(root)
         self.name = str(self.root)
-        self.info = lr.read_info(self.root)
+        self.info = lerobot_fmt.read_info(self.root)
         self.fps = float(self.info["fps"])
-        self._eps = {str(r["episode_index"]): r for r in lr.read_episodes(self.root).to_pylist()}
-        data = lr.read_data(self.root)
+        self._eps = {str(r["episode_index"]): r for r in lerobot_fmt.read_episodes(self.root).to_pylist()}
+        data = lerobot_fmt.read_data(self.root)
         self._data = data.take(pc.sort_indices(data, [("index", "ascending")]))
         feats = self.info["features"]
         self.video_key = next((k for k, v in feats.items() if v["dtype"] == "video"), None)
@@ -326,7 +329,7 @@ class LeRobotCatalog:
             raise InputError(f"{self.root}: the dataset has no video feature")
         row = self.check(episode_id)
         key = self.video_key
-        path = self.root / lr.VIDEO_PATH.format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
+        path = self.root / lerobot_fmt.VIDEO_PATH.format(video_key=key, chunk_index=row[f"videos/{key}/chunk_index"],
                                                 file_index=row[f"videos/{key}/file_index"])
         if not 0 <= k < row["length"]:
             raise InputError(f"episode {episode_id}: frame {k} is outside 0..{row['length'] - 1}")
@@ -340,14 +343,14 @@ class LeRobotCatalog:
 def _frame_at(reader: FrameReader, t: float) -> int:
     """The frame number of the file's frame at time `t` (s): nearest presentation time."""
     times = reader.pts * reader.time_base
-    return int(np.clip(np.searchsorted(times, t - lr.TIMESTAMP_TOLERANCE_S), 0, len(times) - 1))
+    return int(np.clip(np.searchsorted(times, t - lerobot_fmt.TIMESTAMP_TOLERANCE_S), 0, len(times) - 1))
 
 
 def open_catalog(path: Path, *, build_proxies: bool = False) -> StoreCatalog | LeRobotCatalog:
-    """A store (``store.json``) or a LeRobot v3.0 dataset (``meta/info.json``) at `path`."""
+    """A store (its ``store.json``) or a LeRobot v3.0 dataset (``meta/info.json``) at `path`."""
     path = Path(path)
     if Store(path).exists():
         return StoreCatalog(Store.open(path), build_proxies=build_proxies)
-    if lr.is_lerobot_dataset(path):
+    if lerobot_fmt.is_lerobot_dataset(path):
         return LeRobotCatalog(path)
-    raise InputError(f"{path}: neither an ltdata store (store.json) nor a LeRobot v3.0 dataset (meta/info.json)")
+    raise InputError(f"{path}: neither an ltdata store ({STORE_FILE}) nor a LeRobot v3.0 dataset (meta/info.json)")

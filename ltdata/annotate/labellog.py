@@ -33,8 +33,8 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..ids import check_id, safe_child
+from ..store import Store
 
-ANNOTATIONS_DIR = "annotations"
 LOG_SUFFIX = ".log.jsonl"
 LABELS_SUFFIX = ".labels.csv"
 CSV_COLUMNS = ("episode_id", "start_frame", "end_frame", "instruction", "annotator", "label_id", "duration_s")
@@ -125,7 +125,7 @@ class LabelLog:
     """The labels of one store's episodes; safe across threads and processes (see the module docstring)."""
 
     def __init__(self, store_root: str | Path):
-        self.root = Path(store_root) / ANNOTATIONS_DIR
+        self.root = Store(store_root).annotations_dir
         self._lock = threading.Lock()
         self._cache: dict[str, tuple[tuple[int, int], list[Label]]] = {}
 

@@ -23,18 +23,18 @@ import threading
 from collections import OrderedDict
 from fractions import Fraction
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
+from .. import video
 from ..errors import RejectError
-from ..schema import Reason
-from ..store import FrameSource, atomic_write_json
+from ..progress import Progress, report
+from ..schema import Reason, Stage
+from ..store import FrameSource, Store, atomic_write_json
 
-STAGE = "annotate"
+STAGE = Stage.ANNOTATE
 PROXY_GOP = 15  # frames between keyframes in a proxy (measured: p99 seek ~GOP decodes + one JPEG)
 PROXY_ABOVE_GOP = 2 * PROXY_GOP  # a source with a longer GOP gets a proxy (seeks would decode more)
-PROXY_DIR = "annotations/proxy"
 MAX_WIDTH = 960  # wider sources are served (and proxied) at this width
 JPEG_QUALITY = 85
 DECODED_CACHE = 64  # decoded frames kept (about 4 proxy GOPs)
@@ -56,10 +56,8 @@ def _jpeg(frame, quality: int = JPEG_QUALITY) -> bytes:
 def video_index(path: Path, stream: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
     """(sorted pts of every frame, sorted pts of the keyframes, seconds per pts unit) from the packets,
     without decoding."""
-    import av
-
     try:
-        with av.open(str(path)) as c:
+        with video.open_input(path) as c:
             s = c.streams.video[stream]
             time_base = float(s.time_base)
             pts, keys = [], []
@@ -69,7 +67,7 @@ def video_index(path: Path, stream: int = 0) -> tuple[np.ndarray, np.ndarray, fl
                 pts.append(p.pts)
                 if p.is_keyframe:
                     keys.append(p.pts)
-    except (av.error.FFmpegError, OSError, IndexError) as exc:
+    except (video.FFmpegError, OSError, IndexError) as exc:
         raise RejectError(STAGE, str(path), "", Reason.CORRUPT_CONTAINER, f"cannot read the video: {exc}") from None
     return np.sort(np.asarray(pts, np.int64)), np.sort(np.asarray(keys, np.int64)), time_base
 
@@ -113,8 +111,6 @@ class FrameReader:
             return self._frame(k).to_ndarray(format="rgb24")
 
     def _frame(self, k: int):
-        import av
-
         if not 0 <= k < len(self.pts):
             raise RejectError(STAGE, str(self.path), f"frame {k}", Reason.STORE_MISMATCH,
                               f"frame {k} is outside the video (0..{len(self.pts) - 1})")
@@ -123,7 +119,7 @@ class FrameReader:
             return self._frames[k]
         try:
             if self._container is None:
-                self._container = av.open(str(self.path))
+                self._container = video.open_input(self.path)
             stream = self._container.streams.video[self.stream_index]
             key = int(self.keyframes[max(np.searchsorted(self.keyframes, k, side="right") - 1, 0)])
             floor = -1
@@ -140,7 +136,7 @@ class FrameReader:
                     self._frames.popitem(last=False)
                 if n >= k:
                     break
-        except av.error.FFmpegError as exc:
+        except video.FFmpegError as exc:
             self._decoder, self._last = None, -2
             raise RejectError(STAGE, str(self.path), f"frame {k}", Reason.DECODE_ERROR,
                               f"cannot decode: {exc}") from None
@@ -194,58 +190,57 @@ class RecordReader:
         pass
 
 
-def build_proxy(source: FrameSource, pts: np.ndarray, out: Path, *,
-                progress: Callable[[float], None] | None = None) -> None:
+def build_proxy(source: FrameSource, pts: np.ndarray, out: Path, *, progress: Progress | None = None) -> None:
     """Re-encode every listed frame of `source` (frame number = position in `pts`) as a keyframe-dense
     H.264 file at `out` (written to a temp name, renamed when whole)."""
-    import av
-
-    number = {int(p): i for i, p in enumerate(pts)}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}-{threading.get_ident()}")  # sessions may build at once
-    written = 0
     try:
-        with av.open(source.path) as src, av.open(str(tmp), "w", format="mp4") as dst:
-            ist = src.streams.video[source.stream]
-            width, height = ist.codec_context.width, ist.codec_context.height
-            if width > MAX_WIDTH:
-                width, height = MAX_WIDTH, round(height * MAX_WIDTH / width / 2) * 2
-            ost = dst.add_stream("libx264", rate=30)
-            ost.width, ost.height, ost.pix_fmt = width, height, "yuv420p"
-            ost.time_base = Fraction(1, 30)
-            ost.options = {"preset": "ultrafast", "tune": "fastdecode", "crf": "20", "g": str(PROXY_GOP),
-                           "keyint_min": str(PROXY_GOP), "sc_threshold": "0", "bf": "0", "threads": "1"}
-            for frame in src.decode(ist):
-                n = number.get(frame.pts)
-                if n is None:
-                    continue
-                if n != written:
-                    raise RejectError(STAGE, source.path, f"frame {written}", Reason.DECODE_ERROR,
-                                      f"frame {written} (pts {pts[written]}) did not come out of the decoder")
-                img = frame.reformat(width=width, height=height, format="yuv420p", interpolation="AREA")
-                img.pts, img.time_base = written, Fraction(1, 30)
-                for packet in ost.encode(img):
-                    dst.mux(packet)
-                written += 1
-                if progress and written % 300 == 0:
-                    progress(written / len(pts))
-            for packet in ost.encode():
-                dst.mux(packet)
+        with video.open_input(source.path) as src, video.open_output(tmp, format="mp4") as dst:
+            written = _transcode_proxy(source, pts, src, dst, progress)
         if written != len(pts):
             raise RejectError(STAGE, source.path, f"frame {written}", Reason.DECODE_ERROR,
                               f"video ends after {written} of {len(pts)} frames")
         tmp.replace(out)
-    except av.error.FFmpegError as exc:
+    except video.FFmpegError as exc:
         raise RejectError(STAGE, source.path, "", Reason.DECODE_ERROR, f"cannot make the seek proxy: {exc}") from None
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _transcode_proxy(source: FrameSource, pts: np.ndarray, src, dst, progress: Progress | None) -> int:
+    """Decode `src` and encode its listed frames, in order, into `dst`; the number of frames written."""
+    number = {int(p): i for i, p in enumerate(pts)}
+    ist = src.streams.video[source.stream]
+    width, height = ist.codec_context.width, ist.codec_context.height
+    if width > MAX_WIDTH:
+        width, height = MAX_WIDTH, round(height * MAX_WIDTH / width / 2) * 2
+    ost = video.add_video_stream(dst, "libx264", 30, width, height, time_base=Fraction(1, 30), options={
+        "preset": "ultrafast", "tune": "fastdecode", "crf": "20", "g": str(PROXY_GOP), "keyint_min": str(PROXY_GOP),
+        "sc_threshold": "0", "bf": "0", "threads": "1"})
+    written = 0
+    for frame in src.decode(ist):
+        n = number.get(frame.pts)
+        if n is None:
+            continue
+        if n != written:
+            raise RejectError(STAGE, source.path, f"frame {written}", Reason.DECODE_ERROR,
+                              f"frame {written} (pts {pts[written]}) did not come out of the decoder")
+        img = frame.reformat(width=width, height=height, format="yuv420p", interpolation="AREA")
+        img.pts, img.time_base = written, Fraction(1, 30)
+        video.encode(dst, ost, img)
+        written += 1
+        if written % 300 == 0:
+            report(progress, "proxy", 300, done=written, total=len(pts))
+    video.flush(dst, ost)
+    return written
 
 
 class ProxyCache:
     """The store's proxies: `path` when a valid one exists; `build` makes one (fingerprint recorded beside it)."""
 
     def __init__(self, store_root: str | Path):
-        self.root = Path(store_root) / PROXY_DIR
+        self.root = Store(store_root).proxy_dir
 
     def _paths(self, episode_id: str, camera: str) -> tuple[Path, Path]:
         base = self.root / f"{episode_id}.{camera}"
@@ -261,7 +256,7 @@ class ProxyCache:
         return video if ok else None
 
     def build(self, episode_id: str, camera: str, fp: str, source: FrameSource, pts: np.ndarray,
-              progress: Callable[[float], None] | None = None) -> Path:
+              progress: Progress | None = None) -> Path:
         video, side = self._paths(episode_id, camera)
         build_proxy(source, pts, video, progress=progress)
         atomic_write_json(side, {"fingerprint": fp, "frames": int(len(pts)), "gop": PROXY_GOP, "source": source.path})

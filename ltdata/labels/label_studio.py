@@ -20,11 +20,11 @@ import numpy as np
 import pyarrow as pa
 from pydantic import BaseModel, ValidationError
 
-from ..errors import LtdataError, RejectError
+from ..errors import InputError, RejectError, UsageError
 from ..schema import Reason, Reject
 from ..store import Store, atomic_write_bytes, atomic_write_json
+from .input import LABEL_INPUT_SCHEMA, STAGE
 from .models import LSAnnotation, LSRange, LSResult, LSTask, LSText, LSTimeline, problem
-from .readers import LABEL_INPUT_SCHEMA, STAGE
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -152,27 +152,27 @@ def export_tasks(store: Store, out: Path, *, url_prefix: str = "", relative_to: 
     """
     episodes = store.episodes().select(["episode_id", "primary_camera", "duration_s"]).to_pylist()
     if not episodes:
-        raise LtdataError(f"{store.root}: the store has no episodes to label")
+        raise InputError(f"{store.root}: the store has no episodes to label")
     tasks, rates = [], []
     for ep in episodes:
         src = store.frame_source(ep["episode_id"], ep["primary_camera"])
         if src.kind != "video":
-            raise LtdataError(f"{store.root}: episode {ep['episode_id']} has no video for camera {ep['primary_camera']} "
+            raise InputError(f"{store.root}: episode {ep['episode_id']} has no video for camera {ep['primary_camera']} "
                               "(Label Studio labels videos)")
         video = Path(src.path)
         if relative_to is not None:
             try:
                 video = video.resolve().relative_to(Path(relative_to).resolve())
             except ValueError:
-                raise LtdataError(f"{src.path}: not under --relative-to {relative_to}") from None
+                raise UsageError(f"{src.path}: not under --relative-to {relative_to}") from None
         fps = _video_fps(store, ep["episode_id"], ep["primary_camera"])
         rates.append(fps)
         tasks.append({"data": {"video": f"{url_prefix}{video.as_posix()}", "episode_id": ep["episode_id"],
                                "camera": ep["primary_camera"], "fps": round(fps, 6), "duration_s": ep["duration_s"]}})
     fps = float(np.median(rates))
     if max(rates) - min(rates) > 0.01 * fps:
-        raise LtdataError(f"{store.root}: primary videos have different frame rates ({min(rates):.3f}-{max(rates):.3f} fps); "
-                          "one Label Studio project needs one frameRate")
+        raise InputError(f"{store.root}: primary videos have different frame rates "
+                         f"({min(rates):.3f}-{max(rates):.3f} fps); one Label Studio project needs one frameRate")
     atomic_write_json(out, tasks)
     config = out.with_name(f"{out.stem}.label_config.xml")
     atomic_write_bytes(config, label_config(fps).encode())

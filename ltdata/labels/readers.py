@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,37 +30,17 @@ import pyarrow.compute as pc
 
 from ..errors import RejectError
 from ..schema import Reason, Reject
+from .input import LABEL_INPUT_SCHEMA, STAGE, LabelFile
+from .label_studio import read_export
 
-STAGE = "relabel-join"
 UNITS = {"s": "s", "sec": "s", "seconds": "s", "frame": "frame", "frames": "frame"}
-
-# What every reader returns (times still in their unit; frames 0-based).
-LABEL_INPUT_SCHEMA = pa.schema([
-    ("episode_id", pa.string()),
-    ("start", pa.float64()),
-    ("end", pa.float64()),
-    ("unit", pa.string()),  # "s" | "frame" | null (no unit: rejected)
-    ("instruction_raw", pa.string()),
-    ("annotator", pa.string()),
-    ("label_id", pa.string()),
-    ("source_file", pa.string()),
-    ("source_row", pa.int64()),
-])
 _TEXT_COLUMNS = ("episode_id", "instruction", "annotator", "label_id", "unit")
-
-
-@dataclass
-class LabelFile:
-    """One label file read: its labels plus file-level rejects (a file that cannot be read at all)."""
-
-    path: Path
-    labels: pa.Table
-    rejects: list[Reject] = field(default_factory=list)
 
 
 def detect_format(path: Path) -> str:
     suffix = path.suffix.lower()
-    fmt = {".csv": "csv", ".tsv": "csv", ".jsonl": "jsonl", ".ndjson": "jsonl", ".parquet": "parquet", ".json": "label-studio"}.get(suffix)
+    fmt = {".csv": "csv", ".tsv": "csv", ".jsonl": "jsonl", ".ndjson": "jsonl", ".parquet": "parquet",
+           ".json": "label-studio"}.get(suffix)
     if fmt is None:
         raise RejectError(STAGE, str(path), "", Reason.UNREADABLE,
                           "unknown label file type (use .csv, .jsonl, .parquet, or a Label Studio .json export)")
@@ -266,8 +246,6 @@ def read_label_file(path: Path, default_unit: str = "") -> LabelFile:
             raise RejectError(STAGE, str(path), "", Reason.MISSING_FILE, "label file not found")
         fmt = detect_format(path)
         if fmt == "label-studio":
-            from .label_studio import read_export
-
             labels, rejects = read_export(path)
             return LabelFile(path, labels, rejects)
         labels, rejects = read_native(path, fmt, default_unit)

@@ -16,11 +16,13 @@ import pyarrow as pa
 
 from ..sources.synthetic import Truth
 
-BLOCKS = ("red moon", "red pentagon", "blue moon", "blue cube", "green cube", "green star", "yellow star", "yellow pentagon")
+BLOCKS = ("red moon", "red pentagon", "blue moon", "blue cube", "green cube", "green star", "yellow star",
+          "yellow pentagon")
 VERBS = ("push the", "move the", "slide the", "put the")
 # Image directions (Language-Table convention): up = -x, left = -y.
 DIRECTIONS = {(-1, 0): "up", (1, 0): "down", (0, -1): "left", (0, 1): "right",
-              (-1, -1): "up and to the left", (-1, 1): "up and to the right", (1, -1): "down and to the left", (1, 1): "down and to the right"}
+              (-1, -1): "up and to the left", (-1, 1): "up and to the right", (1, -1): "down and to the left",
+              (1, 1): "down and to the right"}
 
 
 def _direction(delta: np.ndarray) -> str:
@@ -81,7 +83,8 @@ def generate_labels(truths: dict[str, Truth], *, seed: int = 0, annotators: int 
             s, e = _video_time(truth, np.array([wt[a], wt[b + 1]]), fps)
             if e > video_end or e - s < 0.5:
                 continue
-            add(eid, s, e, _noisy(f"{rng.choice(VERBS)} {rng.choice(BLOCKS)} {_direction(wp[b + 1] - wp[a])} and then stop", rng))
+            text = f"{rng.choice(VERBS)} {rng.choice(BLOCKS)} {_direction(wp[b + 1] - wp[a])} and then stop"
+            add(eid, s, e, _noisy(text, rng))
         if rows["episode_id"] and (rng.random() < 0.5 or eid == next(iter(truths))):  # marked twice: a duplicate
             add(eid, rows["start_s"][-1], rows["end_s"][-1], rows["instruction"][-1])
     n_bad = max(4, int(bad_share * len(rows["episode_id"])))

@@ -116,7 +116,8 @@ def _clean_bytes(values: pa.Array, nfkc: bool, lowercase: bool) -> pa.Array:
     is_sep = b == _SEP[0]
     seps = np.flatnonzero(is_sep)
     offsets = seps - np.arange(seps.size)
-    return pa.Array.from_buffers(pa.large_string(), n, [None, pa.py_buffer(offsets), pa.py_buffer(b[~is_sep].tobytes())]).cast(pa.string())
+    buffers = [None, pa.py_buffer(offsets), pa.py_buffer(b[~is_sep].tobytes())]
+    return pa.Array.from_buffers(pa.large_string(), n, buffers).cast(pa.string())
 
 
 def clean_encoded(values: pa.Array | pa.ChunkedArray, *, nfkc: bool = False, lowercase: bool = False,

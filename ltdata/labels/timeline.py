@@ -13,21 +13,23 @@ only read (memory-map) the cache.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
-
-import json
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from ..store import Store, atomic_write_json, atomic_write_parquet
+from ..progress import Progress, report
+from ..store import EPISODE_TIMELINE, LABEL_INDEX_FILE, EpisodeFiles, Store, atomic_write_json, atomic_write_parquet
+
+__all__ = ["EPISODE_TIMELINE", "INDEX_FILE", "PIECE_SCHEMA", "Timelines", "episode_pieces", "load_index", "pieces",
+           "timeline_table", "write_episode_timeline", "write_index"]
 
 TOLERANCE_NS = 1_000  # every frame's time is reproduced within 1 us
-INDEX_FILE = "label_index/timelines.parquet"
-EPISODE_TIMELINE = "timeline.parquet"  # in each episode directory, written by ingest
+INDEX_FILE = LABEL_INDEX_FILE  # the store's path of the cached index
 
 PIECE_SCHEMA = pa.schema([
     ("episode_id", pa.string()),
@@ -53,8 +55,9 @@ def pieces(capture_ns: np.ndarray, video_ns: np.ndarray) -> dict[str, np.ndarray
     """Linear pieces (first frame, length, start values, steps) covering every frame exactly once."""
     n = capture_ns.size
     if n == 0:
-        return {k: np.zeros(0, t) for k, t in (("first_frame", np.int64), ("n_frames", np.int64), ("capture0_ns", np.int64),
-                                                 ("capture_step_ns", np.float64), ("video0_ns", np.int64), ("video_step_ns", np.float64))}
+        kinds = (("first_frame", np.int64), ("n_frames", np.int64), ("capture0_ns", np.int64),
+                 ("capture_step_ns", np.float64), ("video0_ns", np.int64), ("video_step_ns", np.float64))
+        return {k: np.zeros(0, t) for k, t in kinds}
     ok = _regular(np.diff(capture_ns)) & _regular(np.diff(video_ns))
     starts = np.concatenate([[0], np.flatnonzero(~ok) + 1])
     ends = np.concatenate([starts[1:], [n]]) - 1  # inclusive
@@ -90,18 +93,19 @@ def timeline_table(episode_id: str, frames: pa.Table, fp: str) -> pa.Table:
     return pa.table(cols, schema=PIECE_SCHEMA)
 
 
-def write_episode_timeline(episode_dir: Path, episode_id: str, frames: pa.Table, fp: str) -> None:
+def write_episode_timeline(files: EpisodeFiles, episode_id: str, frames: pa.Table, fp: str) -> None:
     """Called by ingest while it writes an episode: its pieces, so relabel-join's index build reads
     this small file instead of the frame table (the cost is paid once, in ingest's workers)."""
-    atomic_write_parquet(Path(episode_dir) / EPISODE_TIMELINE, timeline_table(episode_id, frames, fp))
+    atomic_write_parquet(files.timeline, timeline_table(episode_id, frames, fp))
 
 
 def episode_pieces(store: Store, episode_id: str, camera: str, fp: str) -> pa.Table:
     """The episode's pieces: from the file ingest wrote when it is for this fingerprint, else from the frames."""
-    written = store.episode_dir(episode_id) / EPISODE_TIMELINE
+    written = store.episode_files(episode_id).timeline
     if written.exists():
         table = pq.read_table(written, use_threads=False)
-        if table.schema.equals(PIECE_SCHEMA) and table.num_rows and pc.all(pc.equal(table.column("fingerprint"), fp)).as_py():
+        same = table.schema.equals(PIECE_SCHEMA) and table.num_rows
+        if same and pc.all(pc.equal(table.column("fingerprint"), fp)).as_py():
             return table
     return timeline_table(episode_id, store.frames(episode_id, camera).select(["video_time_s", "capture_ns"]), fp)
 
@@ -112,7 +116,7 @@ def write_index(path: Path, index: pa.Table) -> None:
                          write_statistics=["episode_id", "first_frame"])
 
 
-def load_index(store: Store, episodes: pa.Table, progress=None) -> tuple[pa.Table, np.ndarray, int]:
+def load_index(store: Store, episodes: pa.Table, progress: Progress | None = None) -> tuple[pa.Table, np.ndarray, int]:
     """Timeline pieces of every episode, (re)building the cache for new or changed episodes.
 
     Returns the pieces (sorted by episode id, then first frame; numeric columns only), the number
@@ -120,7 +124,7 @@ def load_index(store: Store, episodes: pa.Table, progress=None) -> tuple[pa.Tabl
     ``timelines.json`` holds the episodes, their fingerprints and piece counts (three lists in
     sorted-id order), so an up-to-date cache is read as is.
     """
-    path = store.root / INDEX_FILE
+    path = store.label_index_path
     side = path.with_suffix(".json")
     eps = episodes.select(["episode_id", "fingerprint", "primary_camera"]).sort_by("episode_id")
     order, fps = eps.column("episode_id").to_pylist(), eps.column("fingerprint").to_pylist()
@@ -128,20 +132,23 @@ def load_index(store: Store, episodes: pa.Table, progress=None) -> tuple[pa.Tabl
     have = have if isinstance(have, dict) else {}
     numeric = [f.name for f in PIECE_SCHEMA if f.name not in ("episode_id", "fingerprint")]
     if have.get("episodes") == order and have.get("fingerprints") == fps:  # memory-mapped: columns used in place
-        return pq.read_table(path, columns=numeric, use_threads=False, memory_map=True), np.array(have["pieces"], np.int64), 0
+        cached = pq.read_table(path, columns=numeric, use_threads=False, memory_map=True)
+        return cached, np.array(have["pieces"], np.int64), 0
     had = dict(zip(have.get("episodes", []), have.get("fingerprints", [])))
-    stale = [(e, fp, cam) for e, fp, cam in zip(order, fps, eps.column("primary_camera").to_pylist()) if had.get(e) != fp]
+    cameras = eps.column("primary_camera").to_pylist()
+    stale = [(e, fp, cam) for e, fp, cam in zip(order, fps, cameras) if had.get(e) != fp]
     stale_ids = {e for e, _, _ in stale}
     keep = pa.array([e for e in order if e in had and e not in stale_ids], pa.string())
     cached = pq.read_table(path, use_threads=False) if len(keep) else PIECE_SCHEMA.empty_table()
     parts = [cached.filter(pc.is_in(cached.column("episode_id"), keep))] if cached.num_rows else []
     for eid, fp, cam in stale:
         parts.append(episode_pieces(store, eid, cam, fp))
-        if progress:
-            progress(1)
-    index = pa.concat_tables(parts or [PIECE_SCHEMA.empty_table()]).sort_by([("episode_id", "ascending"), ("first_frame", "ascending")])
+        report(progress, "index", 1)
+    index = pa.concat_tables(parts or [PIECE_SCHEMA.empty_table()])
+    index = index.sort_by([("episode_id", "ascending"), ("first_frame", "ascending")])
     codes = pc.index_in(index.column("episode_id"), pa.array(order, pa.string())).to_numpy(zero_copy_only=False)
-    counts = np.bincount(codes.astype(np.int64), minlength=len(order)) if index.num_rows else np.zeros(len(order), np.int64)
+    counts = (np.bincount(codes.astype(np.int64), minlength=len(order)) if index.num_rows
+              else np.zeros(len(order), np.int64))
     write_index(path, index)
     atomic_write_json(side, {"episodes": order, "fingerprints": fps, "pieces": counts.tolist()})
     return index.select(numeric), counts, len(stale)
@@ -188,7 +195,8 @@ class Timelines:
         frame_offset = np.concatenate([[0], np.cumsum(n_frames)[:-1]])
         video_offset = np.concatenate([[0], np.cumsum(video_end + 1)[:-1]])
         episode_of_piece = np.repeat(np.arange(n_eps), counts)
-        return cls(episode_ids, ff, nf, index.column("capture0_ns").to_numpy(), index.column("capture_step_ns").to_numpy(), v0, vs,
+        c0, cstep = index.column("capture0_ns").to_numpy(), index.column("capture_step_ns").to_numpy()
+        return cls(episode_ids, ff, nf, c0, cstep, v0, vs,
                    n_frames, video_end, frame_ns, frame_offset, ff + frame_offset[episode_of_piece],
                    video_offset, v0 + video_offset[episode_of_piece])
 

@@ -24,7 +24,8 @@ class RandomPolicy(InstructedPolicy):
 
     observation_keys = (EFFECTOR_TARGET.sim,)
 
-    def __init__(self, control_rate_hz: float, action_limit: float, image_size: tuple[int, int], seed: int | None = None):
+    def __init__(self, control_rate_hz: float, action_limit: float, image_size: tuple[int, int],
+                 seed: int | None = None):
         self.control_rate_hz = control_rate_hz
         self.action_limit = action_limit
         self.image_size = image_size

@@ -27,8 +27,8 @@ import numpy as np
 from ..config import parse_dataclass
 from ..errors import InputError, LtdataError
 from ..extras import torch
+from ..files import atomic_write_json, new_tmp_dir, replace_dir
 from ..schema import SIM_RGB
-from ..store import atomic_write_json, new_tmp_dir, replace_dir
 from .lava import Lava, LavaConfig
 from .loader import ActionStats
 from .text_encoders import TextEncoder, TextEncoderSpec, build_text_encoder, clean_instruction

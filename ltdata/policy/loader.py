@@ -11,20 +11,20 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 import math
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..errors import InputError
-from ..schema import ACTION, LEROBOT_TASK, lerobot_image_key
+from ..formats.lerobot import INFO_PATH, STATS_PATH, DatasetReader, split_indices
+from ..schema import ACTION, lerobot_image_key
 from ..store import atomic_write_bytes
 
 VALIDATION_SPLITS = ("validation", "val")
@@ -90,45 +90,29 @@ def window_indices(step: int, history: int) -> list[int]:
     return [max(step - history + 1 + i, 0) for i in range(history)]
 
 
-def _read_json(path: Path, what: str) -> dict[str, Any]:
-    if not path.is_file():
-        raise InputError(f"{path}: missing; {what}")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON ({exc})") from None
-
-
-def _parquet_files(folder: Path) -> list[Path]:
-    files = sorted(folder.glob("chunk-*/file-*.parquet"))
-    if not files:
-        raise InputError(f"{folder}: no chunk-*/file-*.parquet files")
-    return files
-
-
 def _vectors(column: pa.ChunkedArray, width: int) -> np.ndarray:
     flat = pa.concat_arrays([c.flatten() for c in column.chunks]) if column.num_chunks else pa.array([], pa.float32())
     return np.asarray(flat.to_numpy(zero_copy_only=False), dtype=np.float32).reshape(-1, width)
 
 
 class LeRobotDatasetInfo:
-    """The parts of a LeRobot v3.0 dataset the policy needs: one camera, action, task, stats, split."""
+    """The parts of a LeRobot v3.0 dataset the policy needs: one camera, action, task, stats, split
+    (read through the one LeRobot reader, ``ltdata.formats.lerobot.DatasetReader``)."""
 
     def __init__(self, root: str | Path, camera: str = ""):
-        self.root = Path(root)
-        self.info = _read_json(self.root / "meta" / "info.json", "not a LeRobot v3.0 dataset (meta/info.json)")
-        version = str(self.info.get("codebase_version", ""))
-        if not version.startswith("v3"):
-            raise InputError(f"{self.root / 'meta/info.json'}: codebase_version {version!r}; this loader reads v3.0")
-        self.fps = float(self.info["fps"])
-        features: dict[str, Any] = self.info.get("features", {})
+        self.reader = DatasetReader(root)
+        self.root = self.reader.root
+        self.info = self.reader.info
+        self.fps = float(self.reader.fps)
+        features = self.reader.features
+        where = self.root / INFO_PATH
         self.camera_key = self._camera_key(features, camera)
         if features[self.camera_key].get("dtype") != "video":
-            raise InputError(f"{self.root / 'meta/info.json'}: feature {self.camera_key!r} is stored as "
-                              f"{features[self.camera_key].get('dtype')!r}; only video cameras are read")
+            raise InputError(f"{where}: feature {self.camera_key!r} is stored as "
+                             f"{features[self.camera_key].get('dtype')!r}; only video cameras are read")
         self.action_key = ACTION.lerobot
         if self.action_key not in features:
-            raise InputError(f"{self.root / 'meta/info.json'}: no {self.action_key!r} feature; features: {sorted(features)}")
+            raise InputError(f"{where}: no {self.action_key!r} feature; features: {sorted(features)}")
         self.action_dim = int(np.prod(features[self.action_key]["shape"]))
         height, width = features[self.camera_key]["shape"][:2]
         self.video_size = (int(height), int(width))
@@ -140,22 +124,23 @@ class LeRobotDatasetInfo:
     def _camera_key(self, features: dict[str, Any], camera: str) -> str:
         prefix = lerobot_image_key("")
         cameras = sorted(k for k in features if k.startswith(prefix))
-        where = self.root / "meta/info.json"
+        where = self.root / INFO_PATH
         if camera:
             key = camera if camera.startswith(prefix) else lerobot_image_key(camera)
             if key not in features:
                 raise InputError(f"{where}: no camera feature {key!r}; cameras: {cameras or 'none'}")
             return key
+        if not cameras:
+            raise InputError(f"{where}: no camera feature (observation.images.*)")
         if len(cameras) != 1:
-            raise InputError(f"{where}: {'no camera feature (observation.images.*)' if not cameras else 'several cameras ' + str(cameras)}"
-                              f"{'' if not cameras else '; pick one with camera = NAME'}")
+            raise InputError(f"{where}: several cameras {cameras}; pick one with camera = NAME")
         return cameras[0]
 
     def _action_stats(self) -> ActionStats:
-        path = self.root / "meta" / "stats.json"
-        stats = _read_json(path, "the action normalization needs the dataset's statistics (meta/stats.json)")
+        path = self.root / STATS_PATH
+        stats = self.reader.stats("the action normalization needs the dataset's statistics (meta/stats.json)")
         entry = stats.get(self.action_key, {})
-        if "mean" not in entry or "std" not in entry:
+        if not isinstance(entry, dict) or "mean" not in entry or "std" not in entry:
             raise InputError(f"{path}: no mean/std for {self.action_key!r}; recompute the dataset statistics")
         mean = np.asarray(entry["mean"], dtype=np.float64).reshape(-1)
         std = np.asarray(entry["std"], dtype=np.float64).reshape(-1)
@@ -164,45 +149,23 @@ class LeRobotDatasetInfo:
         return ActionStats(tuple(mean.tolist()), tuple(std.tolist()))
 
     def _tasks(self) -> list[str]:
-        path = self.root / "meta" / "tasks.parquet"
-        if not path.is_file():
-            raise InputError(f"{path}: missing; the instructions (tasks) are needed")
-        table = pq.read_table(path)
-        names = table.column(LEROBOT_TASK) if LEROBOT_TASK in table.column_names else table.column(table.column_names[-1])
-        order = np.asarray(table.column("task_index").to_numpy())
-        tasks = [""] * (int(order.max()) + 1 if len(order) else 0)
-        for i, name in zip(order, names.to_pylist()):
-            tasks[int(i)] = str(name)
+        by_index = self.reader.tasks()
+        tasks = [""] * (max(by_index) + 1 if by_index else 0)
+        for i, name in by_index.items():
+            tasks[i] = name
         return tasks
 
     def _episodes(self) -> list[Episode]:
         cam = self.camera_key
         cols = ["episode_index", "length", "dataset_from_index", f"videos/{cam}/chunk_index",
                 f"videos/{cam}/file_index", f"videos/{cam}/from_timestamp"]
-        episodes = []
-        for path in _parquet_files(self.root / "meta" / "episodes"):
-            table = pq.read_table(path)
-            missing = [c for c in cols if c not in table.column_names]
-            if missing:
-                raise InputError(f"{path}: missing episode column(s) {missing}")
-            for row in table.select(cols).to_pylist():
-                video = self.root / self.info["video_path"].format(
-                    video_key=cam, chunk_index=row[cols[3]], file_index=row[cols[4]])
-                episodes.append(Episode(int(row["episode_index"]), int(row["length"]), int(row["dataset_from_index"]),
-                                        video, float(row[cols[5]])))
-        return sorted(episodes, key=lambda e: e.index)
+        return [Episode(int(row["episode_index"]), int(row["length"]), int(row["dataset_from_index"]),
+                        self.reader.video_file(cam, row), float(row[f"videos/{cam}/from_timestamp"]))
+                for row in self.reader.episodes(cols).to_pylist()]
 
     def _load_steps(self) -> None:
         """Actions and task indices of every step, in global `index` order."""
-        cols = ["index", "task_index", self.action_key]
-        parts = []
-        for path in _parquet_files(self.root / "data"):
-            names = pq.read_schema(path).names
-            missing = [c for c in cols if c not in names]
-            if missing:
-                raise InputError(f"{path}: missing column(s) {missing}")
-            parts.append(pq.read_table(path, columns=cols))
-        table = pa.concat_tables(parts)
+        table = self.reader.data(["index", "task_index", self.action_key])
         index = np.asarray(table.column("index").to_numpy())
         order = np.argsort(index, kind="stable")
         self._row_of_index = {int(v): i for i, v in enumerate(index[order])} if not np.array_equal(
@@ -237,28 +200,23 @@ class LeRobotDatasetInfo:
         return self.episodes[: n - n_val], self.episodes[n - n_val:]
 
     def _range_ids(self, spec: str, name: str) -> set[int]:
-        ids: set[int] = set()
-        for part in str(spec).split(","):
-            try:
-                start, stop = (int(v) for v in part.split(":"))
-            except ValueError:
-                raise InputError(f"{self.root / 'meta/info.json'}: splits.{name} = {spec!r}; expected 'START:STOP'") from None
-            ids.update(range(start, stop))
-        return ids
+        return set(split_indices(spec, f"{self.root / INFO_PATH}: splits.{name}"))
 
     def fingerprint(self) -> str:
-        return hashlib.sha256((self.root / "meta" / "info.json").read_bytes()).hexdigest()[:16]
+        return hashlib.sha256((self.root / INFO_PATH).read_bytes()).hexdigest()[:16]
 
 
 def decode_episode(ds: LeRobotDatasetInfo, ep: Episode, height: int, width: int) -> np.ndarray:
     """All frames of one episode, decoded in one sequential pass: (length, height, width, 3) uint8."""
     import av
 
+    from ..video import open_input  # the decode guard against FFmpeg's log callback (see there)
+
     out = np.empty((ep.length, height, width, 3), dtype=np.uint8)
     filled = np.zeros(ep.length, dtype=bool)
     half = 0.5 / ds.fps
     try:
-        with av.open(str(ep.video)) as container:
+        with open_input(ep.video) as container:
             stream = container.streams.video[0]
             stream.thread_type = "AUTO"
             tb = float(stream.time_base)

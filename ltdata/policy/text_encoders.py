@@ -14,10 +14,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import pyarrow as pa
 import torch
 from torch import nn
-
-import pyarrow as pa
 
 from ..config import LabelsConfig
 from ..errors import LtdataError

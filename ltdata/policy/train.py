@@ -10,26 +10,34 @@ with the weights an uninterrupted one would have (on CPU, where kernels are dete
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from ..config import load_toml_dataclass
 from ..errors import InputError, LtdataError
 from ..extras import require_extra, torch
-from ..store import atomic_write_bytes, fingerprint
+from ..files import atomic_write_bytes, fingerprint
 from .checkpoint import PolicyMeta, load_train_state, load_weights, save_checkpoint
 from .lava import Lava, LavaConfig
 from .loader import LeRobotDatasetInfo, LoaderConfig, WindowStream, make_loader
 from .metrics import METRICS_FILE, MetricsLog, read_metrics
-from .text_encoders import FrozenTextEncoder, TextEncoder, TextEncoderSpec, build_text_encoder, clean_instruction, default_cleaning
+from .text_encoders import (
+    FrozenTextEncoder,
+    TextEncoder,
+    TextEncoderSpec,
+    build_text_encoder,
+    clean_instruction,
+    default_cleaning,
+)
 
 Switch = Literal["auto", "on", "off"]
 # TrainConfig keys a resumed run may change: they touch neither the weights nor the data order
-RESUMABLE = ("steps", "sim_eval", "log_every", "tensorboard", "wandb_project")
+RESUMABLE = ("steps", "sim_eval", "log_every", "tensorboard", "wandb_project", "time_budget_s", "stop_loss")
 
 
 @dataclass
@@ -51,6 +59,8 @@ class TrainConfig:
     optimizer with a batch that fits one machine."""
 
     steps: int = 1000  # optimizer steps
+    time_budget_s: float = 0.0  # > 0: stop (and save) once training has run this long, pauses included
+    stop_loss: float = 0.0  # > 0: stop (and save) at the first logged training loss below it
     batch_size: int = 64  # per loader batch; an optimizer step takes grad_accum of them
     grad_accum: int = 1
     lr: float = 1e-3
@@ -63,6 +73,7 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda[:N]
     amp: Switch = "auto"  # bf16 autocast; auto = on with CUDA
     compile: Switch = "auto"  # torch.compile; auto = on with CUDA
+    channels_last: Switch = "auto"  # conv weights (so the convs) in NHWC; auto = on with CUDA (tensor cores)
     seed: int = 0
     model: LavaConfig = field(default_factory=LavaConfig)
     loader: LoaderConfig = field(default_factory=LoaderConfig)
@@ -116,13 +127,16 @@ class Trainer:
         self.text: TextEncoder = build_text_encoder(cfg.text_encoder).to(self.device)
         self.table = self.text.encode(self.texts).to(self.device) if isinstance(self.text, FrozenTextEncoder) else None
         self.model = Lava(cfg.model, self.text.dim).to(self.device)
+        if _switch(cfg.channels_last, cuda):
+            self.model = self.model.to(memory_format=torch.channels_last)
         params = list(self.model.parameters()) + (list(self.text.parameters()) if self.text.trainable else [])
         self.optimizer = torch.optim.Adam(params, lr=cfg.lr)
         self.forward = torch.compile(self.model) if self.use_compile else self.model
         size = (cfg.model.image_height, cfg.model.image_width)
         train_eps, val_eps = self.ds.split(cfg.loader.val_fraction)
         self.train_stream = WindowStream(self.ds, train_eps, cfg.loader, True, size, cfg.model.history)
-        self.val_stream = WindowStream(self.ds, val_eps, cfg.loader, False, size, cfg.model.history) if val_eps else None
+        self.val_stream = WindowStream(self.ds, val_eps, cfg.loader, False, size,
+                                       cfg.model.history) if val_eps else None
         self.step, self.epoch, self.batch_in_epoch = 0, 0, 0
         if cfg.sim_eval.every:
             self._check_sim_eval()
@@ -275,23 +289,30 @@ class Trainer:
             window.loss_sum, window.steps = window.loss_sum + step_loss, window.steps + 1
             if on_step:
                 on_step(self.step, cfg.steps, step_loss)
-            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+            logging = self.step % cfg.log_every == 0
+            mean_loss = window.loss_sum / window.steps
+            out_of_time = bool(cfg.time_budget_s) and time.perf_counter() - t_start >= cfg.time_budget_s
+            small = bool(cfg.stop_loss) and logging and mean_loss < cfg.stop_loss
+            last = self.step == cfg.steps or out_of_time or small
+            if logging or last:
                 per_step = (time.perf_counter() - t_start) / (self.step - first_step)  # pauses included: a true ETA
-                log.add({"step": self.step, "train_loss": window.loss_sum / window.steps,
+                log.add({"step": self.step, "train_loss": mean_loss,
                          "samples_per_s": window.rate(), "eta_s": round(per_step * (cfg.steps - self.step), 1)})
                 window = _Window()
             pause_start = time.perf_counter()
-            if (cfg.val_every and self.step % cfg.val_every == 0) or self.step == cfg.steps:
+            if (cfg.val_every and self.step % cfg.val_every == 0) or last:
                 val_loss = self.validate()
                 if val_loss is not None:
                     log.add({"step": self.step, "val_loss": val_loss})
             sim_due = bool(cfg.sim_eval.every) and self.step % cfg.sim_eval.every == 0
-            if sim_due or self.step % cfg.checkpoint_every == 0 or self.step == cfg.steps:
+            if sim_due or self.step % cfg.checkpoint_every == 0 or last:
                 path = self.save()
                 if sim_due:
                     log.add({"step": self.step, **self.sim_evaluate(path)})
                 plot_learning_curve(log.rows, self.out / "learning_curve.png")
             window.paused += time.perf_counter() - pause_start
+            if last:
+                break
         stream.close()
 
 

@@ -11,8 +11,8 @@ only enqueues.
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -174,10 +174,9 @@ class OpenCVCamera(ThreadedCamera):
         self._cap = None
 
     def _open(self) -> None:
-        try:
-            import cv2
-        except ImportError:
-            raise LtdataError("--camera opencv:N needs OpenCV: pip install opencv-python-headless") from None
+        from ..extras import require_extra
+
+        cv2 = require_extra("cv2", "robot", "--camera opencv:N")
         self._cv2 = cv2
         cap = cv2.VideoCapture(self.index)
         if not cap.isOpened():

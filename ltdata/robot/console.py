@@ -9,8 +9,10 @@ Command language (terminal lines; the web page sends the same commands as JSON):
   /clear NAME             clean_error + re-enable, after a y/N confirmation
   /status   /prompt (a new long-horizon prompt)   /quit
 Ctrl-C in the terminal is the keyboard e-stop: every arm stops, then the session ends.
-The web page: live camera per robot, instruction box (all or one robot), stop and e-stop buttons,
-Escape = e-stop, arrow keys / WASD drive the arm when teleoperation is on. It is served on 127.0.0.1
+The web page (static/console.*): live camera and a coloured state per robot, a recording indicator, the
+key hints, instruction box (all or one robot), stop and e-stop buttons; Escape = e-stop from anywhere,
+arrow keys / WASD drive the arm when teleoperation is on (never while the text box has the focus, which
+it only gets on `i` or a click, and gives back on Enter). It is served on 127.0.0.1
 behind ltdata/web (session token, Host/Origin checks, JSON only, bounded bodies); its e-stop reads no
 body, so nothing a request carries can keep it from stopping every robot.
 """
@@ -21,16 +23,20 @@ import json
 import math
 import sys
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Any, Callable, TextIO
+from pathlib import Path
+from typing import Any, TextIO
 
 import numpy as np
 
 from ..errors import LtdataError
 from ..web.security import BadRequest, json_object
 from ..web.server import LocalServer
-from .runner import Event, Session
+from .events import Event
+from .session import Session
+from .timebase import now_ns
 
 
 @dataclass(frozen=True)
@@ -70,12 +76,25 @@ class Operator:
     """Runs commands on a session; shared by both consoles. `prompt` draws long-horizon prompts."""
 
     def __init__(self, session: Session, draw_prompt: Callable[[], str] | None = None,
-                 teleop: Any = None):
+                 teleop: Any = None, policy: str = ""):
         self.session = session
         self.draw_prompt = draw_prompt
         self.teleop = teleop  # a teleop.TeleopInput when `collect` drives arms by hand
+        self.policy = policy  # what the page's title names
         self.prompts: list[str] = []
+        self.recorders: list[Any] = []  # recorder.Recorder per robot while the session records
+        self.recording_since_ns = 0
         self.quit = threading.Event()
+
+    def record(self, recorders: list[Any]) -> None:
+        """The recorders the consoles report on (frames written, dropped) from now on."""
+        self.recorders, self.recording_since_ns = list(recorders), now_ns()
+
+    def recording(self) -> dict[str, Any]:
+        robots = {r.runner.name: {"episode": r.episode_id, "frames": r.frames_written, "dropped": r.dropped_frames}
+                  for r in self.recorders}
+        elapsed = (now_ns() - self.recording_since_ns) / 1e9 if robots else 0.0
+        return {"on": bool(robots), "elapsed_s": round(elapsed, 1), "robots": robots}
 
     def new_prompt(self) -> str:
         if self.draw_prompt is None:
@@ -163,54 +182,10 @@ def encode_jpeg(rgb: np.ndarray) -> bytes:
     return b"".join(bytes(p) for p in codec.encode(frame)) + b"".join(bytes(p) for p in codec.encode(None))
 
 
-PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>ltdata run</title>
-<style>body{font-family:sans-serif;margin:1em}.robot{display:inline-block;margin:.5em;vertical-align:top}
-img{width:480px;border:1px solid #888}#log{font-family:monospace;font-size:12px;white-space:pre;height:12em;overflow:auto}
-button.stop{background:#c00;color:#fff;font-weight:bold}</style></head><body>
-<h3>ltdata run</h3><div id="prompt"></div>
-<form id="f"><select id="who"><option value="all">all robots</option></select>
-<input id="text" size="60" placeholder="instruction" autofocus><button>send</button>
-<button type="button" class="stop" onclick="cmd('estop',{})">E-STOP all (Esc)</button>
-<button type="button" onclick="cmd('stop',{robot:who.value})">stop</button>
-<button type="button" onclick="cmd('resume',{robot:who.value})">resume</button></form>
-<div id="robots"></div><div id="log"></div>
-<script>
-const who=document.getElementById('who'), robots=document.getElementById('robots');
-async function cmd(verb, body){const r=await fetch('/api/'+verb,{method:'POST',body:JSON.stringify(body),
-  headers:{'Content-Type':'application/json'}});
- const j=await r.json(); if(j.error) alert(j.error);
- else if(j.reply && verb!=='teleop') console.log(j.reply); return j;}
-document.getElementById('f').onsubmit=e=>{e.preventDefault();const t=document.getElementById('text');
- cmd('instruct',{robot:who.value,text:t.value}); t.value='';};
-function clearErr(n){ if(confirm('clean_error and re-enable '+n+'? The arm may move on resume.')) cmd('clear',{robot:n,confirm:true}); }
-const keys={ArrowUp:[-1,0],KeyW:[-1,0],ArrowDown:[1,0],KeyS:[1,0],ArrowLeft:[0,-1],KeyA:[0,-1],ArrowRight:[0,1],KeyD:[0,1]};
-let held=new Set(), teleop=false;
-function drive(){ if(!teleop) return; let v=[0,0]; held.forEach(k=>{v[0]+=keys[k][0];v[1]+=keys[k][1];});
- cmd('teleop',{robot:who.value,vx:v[0],vy:v[1]}); }
-document.addEventListener('keydown',e=>{ if(e.key==='Escape'){cmd('estop',{});return;}
- if(teleop && keys[e.code] && document.activeElement.id!=='text'){held.add(e.code);e.preventDefault();} });
-document.addEventListener('keyup',e=>{ held.delete(e.code); });
-setInterval(drive,100);
-function robotBox(name){ const d=document.createElement('div'); d.className='robot';
- const b=document.createElement('b'); b.textContent=name; const img=document.createElement('img');
- const st=document.createElement('div'); st.className='st'; const c=document.createElement('button');
- c.textContent='clear error'; c.onclick=()=>clearErr(name); d.append(b,document.createElement('br'),img,st,c);
- robots.appendChild(d); const o=document.createElement('option'); o.value=o.textContent=name; who.appendChild(o);
- return d; }
-const boxes={};
-async function tick(){ const r=await fetch('/api/status'); if(!r.ok){document.getElementById('log').textContent=
-  'console refused: '+(await r.json()).error; return;} const s=await r.json(); teleop=s.teleop;
- document.getElementById('prompt').textContent = s.prompt ? 'prompt: '+s.prompt : '';
- for(const r of s.robots){ const d=boxes[r.name]||(boxes[r.name]=robotBox(r.name));
-  d.querySelector('img').src='/frame/'+encodeURIComponent(r.name)+'.jpg?'+Date.now();
-  d.querySelector('.st').textContent=(r.halt||'running')+(r.reason?' ('+r.reason+')':'')+(r.holding?' (holding)':'')+
-   (r.dry_run?' DRY-RUN':'')+(r.fault?' FAULT '+r.fault:'')+' | '+r.instruction+' | target '+r.target+
-   ' | delta '+r.last_delta; }
- document.getElementById('log').textContent=s.events.join('\\n'); }
-setInterval(tick,200);
-</script></body></html>"""
+STATIC_DIR = Path(__file__).with_name("static")  # the page: console.html, .css, .js
 
 ESTOP_PATH = "/api/estop"
+RECENT_EVENTS = 50  # the page's event log
 
 
 class WebConsole:
@@ -219,7 +194,8 @@ class WebConsole:
     def __init__(self, operator: Operator, server: LocalServer):
         self.operator = operator
         self.server = server
-        self._recent: list[str] = []
+        self._recent: list[Event] = operator.session.events.recent(RECENT_EVENTS)  # what came before the page
+        self._started_ns = self._recent[0].time_ns if self._recent else now_ns()  # the page's times count from here
         operator.session.events.listen(self._keep)
 
     @property
@@ -232,13 +208,23 @@ class WebConsole:
         return LocalServer(port, bodyless_posts=frozenset({ESTOP_PATH}), **limits)
 
     def _keep(self, e: Event) -> None:
-        self._recent = (self._recent + [f"{'[' + e.robot + '] ' if e.robot else ''}{e.kind}: {e.message}"])[-50:]
+        self._recent = (self._recent + [e])[-RECENT_EVENTS:]
+
+    def _event(self, e: Event) -> dict[str, str]:
+        """One event for the page, its time as minutes:seconds since the session's first event."""
+        m, s = divmod(max(0, round((e.time_ns - self._started_ns) / 1e9)), 60)
+        return {"age": f"+{m}:{s:02d}", "robot": e.robot, "kind": e.kind, "message": e.message}
 
     def status(self) -> dict[str, Any]:
-        st = self.operator.session.status()
-        st["events"] = self._recent
-        st["teleop"] = self.operator.teleop is not None
-        st["prompt"] = self.operator.prompts[-1] if self.operator.prompts else ""
+        op = self.operator
+        st = op.session.status()
+        st["events"] = [self._event(e) for e in self._recent]
+        st["teleop"] = op.teleop is not None
+        st["mode"] = "collect" if op.teleop is not None else "run"
+        st["policy"] = op.policy
+        st["prompts"] = op.draw_prompt is not None
+        st["prompt"] = op.prompts[-1] if op.prompts else ""
+        st["recording"] = op.recording()
         return st
 
     def estop(self) -> dict[str, Any]:
@@ -279,11 +265,12 @@ class WebConsole:
         from starlette.applications import Starlette
         from starlette.concurrency import run_in_threadpool
         from starlette.requests import Request
-        from starlette.responses import HTMLResponse, JSONResponse, Response
-        from starlette.routing import Route
+        from starlette.responses import FileResponse, JSONResponse, Response
+        from starlette.routing import Mount, Route
+        from starlette.staticfiles import StaticFiles
 
         def page(request: Request) -> Response:
-            return HTMLResponse(PAGE)
+            return FileResponse(STATIC_DIR / "console.html", media_type="text/html")
 
         def status(request: Request) -> Response:
             return JSONResponse(self.status())
@@ -308,6 +295,7 @@ class WebConsole:
                 return JSONResponse({"error": str(exc)}, 400)
 
         return Starlette(routes=[Route("/", page), Route("/api/status", status), Route("/frame/{robot}.jpg", frame),
+                                 Mount("/static", StaticFiles(directory=STATIC_DIR)),
                                  Route(ESTOP_PATH, estop, methods=["POST"]),
                                  Route("/api/{verb}", command, methods=["POST"])])
 

@@ -48,7 +48,7 @@ class SafetyConfig:
         return self.max_speed_m_s / rate_hz
 
 
-class Halt(str, enum.Enum):
+class Halt(enum.StrEnum):
     """Why an arm is not following the policy (none: it is)."""
 
     NONE = ""

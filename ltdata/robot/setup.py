@@ -13,9 +13,10 @@ import getpass
 import math
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from ..errors import LtdataError, UsageError
 from ..ids import check_id
@@ -23,10 +24,12 @@ from ..policy.protocol import Policy, check_rate
 from ..sim import constants as C
 from .cameras import DEFAULT_LATENCY_S, FrameHub, OpenCVCamera, RealSenseCamera
 from .console import Operator, TerminalConsole, WebConsole
+from .events import EventLog
 from .prompts import prompt_drawer
 from .recorder import Recorder, session_extra
-from .runner import EventLog, RobotRunner, Session
+from .runner import RobotRunner
 from .safety import SafetyConfig
+from .session import Session
 from .sim_arm import SimArm, SimConfig, SimEnvView, SimWorld
 from .teleop import TeleopInput, TeleopPolicy
 from .timebase import to_host_ns
@@ -169,6 +172,84 @@ class SessionResult:
     capture_ns: dict[str, list[int]]  # robot -> host capture time of every recorded frame
 
 
+class _Live:
+    """A session's parts from start to close, in the order they come up and go down."""
+
+    def __init__(self, spec: RunSpec, rate: float, robots: list[Robot], log_dir: Path | None,
+                 teleop: TeleopInput | None, prompts: bool):
+        self.spec, self.robots = spec, robots
+        self.events = EventLog(log_dir / "events.jsonl" if log_dir else None)
+        self._cameras("start")
+        # Simulated robots' first instruction is the task's, known once the world starts.
+        self.runners = [RobotRunner(r.name, r.arm, r.camera, make_policy(spec, r, rate, teleop), self.events,
+                                    spec.safety, r.first_instruction) for r in robots]
+        self.session = Session(self.runners, self.events, log_dir / "timeline.jsonl" if log_dir else None)
+        self.operator = Operator(self.session, prompt_drawer(spec.seed) if prompts else None, teleop, spec.policy)
+        self.web: WebConsole | None = None
+        self.recorders: list[Recorder] = []
+
+    def _cameras(self, verb: str) -> None:
+        for cam in {id(r.camera): r.camera for r in self.robots}.values():  # one sim camera may serve several
+            if hasattr(cam, verb):
+                getattr(cam, verb)()
+
+    def start(self) -> None:
+        self.session.start()
+        for r, robot in zip(self.runners, self.robots):
+            if not r.instruction and robot.env_view is not None and robot.env_view.world.instruction:
+                self.session.instruct(robot.env_view.world.instruction, r.name, source="sim-task")
+
+    def record(self, record_dir: Path, session_id: str, operator_name: str) -> None:
+        shown = [self.operator.new_prompt()] if self.operator.draw_prompt is not None else []
+        who = operator_name or getpass.getuser()
+        self.recorders = [Recorder(record_dir, r, f"{session_id}-{r.name}", operator=who, prompts=shown)
+                          for r in self.runners]
+        for rec in self.recorders:
+            rec.start()
+        self.operator.record(self.recorders)
+
+    def open_consoles(self, server: Any, terminal: bool, say: Callable[[str], None]) -> None:
+        if server is not None:
+            self.web = WebConsole(self.operator, server)
+            self.web.start()
+            say(f"web console (open this URL, it carries the session token): {self.web.url}")
+        if terminal:
+            TerminalConsole(self.operator).start()
+
+    def wait(self, duration_s: float | None, say: Callable[[str], None]) -> None:
+        """Until the operator quits or `duration_s` passes; Ctrl-C is the keyboard e-stop."""
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        try:
+            while not self.operator.quit.wait(0.1):
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+        except KeyboardInterrupt:
+            say(f"keyboard e-stop: {self.session.emergency_stop('keyboard').message()}")
+
+    def finish_recording(self, session_id: str) -> tuple[list[Path], dict[str, list[int]]]:
+        """Stop every recorded arm, then write each episode (with the prompts shown and the session's facts)."""
+        episodes, captures = [], {}
+        for rec in self.recorders:
+            rec.runner.stop_motion("session ends")
+        for rec in self.recorders:
+            rec.writer.meta["prompts"] = list(self.operator.prompts)
+            episodes.append(rec.close(session_extra(rec.runner, self.session.timeline, self.spec.policy, session_id)))
+            captures[rec.runner.name] = [to_host_ns(t) for t in rec.capture_ns]
+        self.recorders = []
+        self.operator.record([])
+        return episodes, captures
+
+    def close(self) -> None:
+        """Whatever happened: unfinished recordings are aborted, then consoles, arms and cameras stop."""
+        for rec in self.recorders:
+            rec.abort()
+        if self.web is not None:
+            self.web.close()
+        self.session.close()
+        self._cameras("stop")
+        self.events.close()
+
+
 def run_session(spec: RunSpec, *, record_dir: Path | None = None, operator_name: str = "", web_port: int | None = 8765,
                 terminal: bool = True, duration_s: float | None = None, log_dir: Path | None = None,
                 teleop: TeleopInput | None = None, prompts: bool = False, say: Callable[[str], None] = print,
@@ -182,65 +263,19 @@ def run_session(spec: RunSpec, *, record_dir: Path | None = None, operator_name:
     spec.safety.step_m(rate)
     with WebConsole.bind(web_port) if web_port is not None else contextlib.nullcontext() as server:
         robots = build_robots(spec, rate)
-        log_dir = log_dir or (record_dir / ".sessions" / session_id if record_dir else None)
-        events = EventLog(log_dir / "events.jsonl" if log_dir else None)
-        for cam in {id(r.camera): r.camera for r in robots}.values():
-            if hasattr(cam, "start"):
-                cam.start()
-        runners = []
-        for r in robots:
-            # Simulated robots' first instruction is the task's, known once the world starts.
-            runners.append(RobotRunner(r.name, r.arm, r.camera, make_policy(spec, r, rate, teleop), events,
-                                       spec.safety, r.first_instruction))
-        session = Session(runners, events, log_dir / "timeline.jsonl" if log_dir else None)
-        operator = Operator(session, prompt_drawer(spec.seed) if prompts else None, teleop)
-        web = None
-        recorders: list[Recorder] = []
-        episodes: list[Path] = []
-        captures: dict[str, list[int]] = {}
+        live = _Live(spec, rate, robots, log_dir or (record_dir / ".sessions" / session_id if record_dir else None),
+                     teleop, prompts)
+        episodes, captures = [], {}
         try:
-            session.start()
-            for r, robot in zip(runners, robots):
-                if not r.instruction and robot.env_view is not None and robot.env_view.world.instruction:
-                    session.instruct(robot.env_view.world.instruction, r.name, source="sim-task")
+            live.start()
             if record_dir is not None:
-                shown = [operator.new_prompt()] if prompts else []
-                who = operator_name or getpass.getuser()
-                recorders = [Recorder(record_dir, r, f"{session_id}-{r.name}", operator=who, prompts=shown)
-                             for r in runners]
-                for rec in recorders:
-                    rec.start()
-            if server is not None:
-                web = WebConsole(operator, server)
-                web.start()
-                say(f"web console (open this URL, it carries the session token): {web.url}")
-            if terminal:
-                TerminalConsole(operator).start()
+                live.record(record_dir, session_id, operator_name)
+            live.open_consoles(server, terminal, say)
             if on_started is not None:
-                on_started(session, operator, web)
-            deadline = None if duration_s is None else time.monotonic() + duration_s
-            try:
-                while not operator.quit.wait(0.1):
-                    if deadline is not None and time.monotonic() >= deadline:
-                        break
-            except KeyboardInterrupt:
-                say(f"keyboard e-stop: {session.emergency_stop('keyboard').message()}")
-            for rec in recorders:
-                rec.runner.stop_motion("session ends")
-            for rec in recorders:
-                rec.writer.meta["prompts"] = list(operator.prompts)
-                episodes.append(rec.close(session_extra(rec.runner, session.timeline, spec.policy, session_id)))
-                captures[rec.runner.name] = [to_host_ns(t) for t in rec.capture_ns]
-            recorders = []
+                on_started(live.session, live.operator, live.web)
+            live.wait(duration_s, say)
+            episodes, captures = live.finish_recording(session_id)
         finally:
-            for rec in recorders:
-                rec.abort()
-            if web is not None:
-                web.close()
-            session.close()
-            for cam in {id(r.camera): r.camera for r in robots}.values():
-                if hasattr(cam, "stop"):
-                    cam.stop()
-            events.close()
-        return SessionResult(session_id, {r.name: r.stats for r in runners}, episodes, events, list(session.timeline),
-                             captures)
+            live.close()
+        return SessionResult(session_id, {r.name: r.stats for r in live.runners}, episodes, live.events,
+                             list(live.session.timeline), captures)

@@ -19,8 +19,9 @@ motion_enable, set_mode, set_state) runs only when the operator confirms.
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -170,11 +171,10 @@ class XArm:
         """A controller error/warning code in the SDK's words, or an API return code ("api")."""
         if kind == "api":
             return f"{API_CODES.get(code, 'failed')} (API code {code})"
-        try:
-            from xarm.core.config.x_code import ControllerError, ControllerWarn
-        except ImportError:
-            return f"{kind} {code}"
-        info = (ControllerWarn if kind == "warning" else ControllerError)(code)
+        from ..extras import require_extra
+
+        codes = require_extra("xarm.core.config.x_code", "robot", "the xArm's error and warning texts")
+        info = (codes.ControllerWarn if kind == "warning" else codes.ControllerError)(code)
         return f"{info.title['en']} ({'W' if kind == 'warning' else 'C'}{code}). {info.description['en']}".strip()
 
     def close(self) -> None:

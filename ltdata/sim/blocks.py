@@ -49,7 +49,8 @@ def _heart(size: float, n: int = 24) -> list[Corner]:
     pts *= size / (pts.max(axis=0) - pts.min(axis=0)).max()
     # The parametric curve runs clockwise; the notch and the tip (on x = 0) get fillets.
     on_axis = np.abs(pts[::-1, 0]) < 1e-9
-    return [(float(px), float(py), 0.003 if axis else 0.0, 3 if axis else 1) for (px, py), axis in zip(pts[::-1], on_axis)]
+    return [(float(px), float(py), 0.003 if axis else 0.0, 3 if axis else 1) for (px, py), axis in zip(pts[::-1],
+                                                                                                       on_axis)]
 
 
 # The paper's real-world shapes (REAL_8), full outlines counter-clockwise.
@@ -216,7 +217,7 @@ class BlockMesh:
         return [v.tolist() for v in verts], idx, [v.tolist() for v in normals]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def block_mesh(shape: str) -> BlockMesh:
     mesh = BlockMesh(shape, tuple(_full(shape)))
     if _signed_area(mesh.outline) <= 0:

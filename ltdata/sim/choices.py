@@ -8,7 +8,8 @@ loads this file by path to exhaust the public env's samplers the same way.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 
 class Picker:

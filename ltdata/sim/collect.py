@@ -23,18 +23,19 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
 from ..errors import LtdataError
 from ..executor import Executor, LocalExecutor
+from ..files import atomic_write_bytes, atomic_write_json, fingerprint, remove_leftover_dirs
 from ..schema import SIM_RGB
 from ..sources.raw import MANIFEST, RawEpisodeWriter
-from ..store import atomic_write_bytes, atomic_write_json, fingerprint, remove_leftover_dirs
 from . import constants as C
 from .env import EnvConfig, LanguageTableEnv
 from .instructions import generate
@@ -88,7 +89,8 @@ class CollectConfig:
             raise LtdataError(f"command rate {self.command_hz:g} Hz must be in (0, 240]")
         if self.width < 16 or self.height < 16 or self.width % 2 or self.height % 2:
             raise LtdataError(f"camera size {self.width}x{self.height}: width and height must be even and >= 16")
-        if not (0 <= self.drop_rate < 0.5 and self.latency_s >= 0 and self.jitter_s >= 0 and 0 <= self.noisy_share <= 1):
+        if not (0 <= self.drop_rate < 0.5 and self.latency_s >= 0 and self.jitter_s >= 0
+                and 0 <= self.noisy_share <= 1):
             raise LtdataError("need 0 <= drop_rate < 0.5, latency_s >= 0, jitter_s >= 0, 0 <= noisy_share <= 1")
         if self.labels_per_episode < 0:
             raise LtdataError("labels_per_episode must be >= 0")
@@ -111,7 +113,7 @@ class EpisodeTask:
 
 
 @dataclass
-class EpisodeResult:
+class CollectedEpisode:
     episode_id: str
     sim_s: float
     wall_s: float
@@ -126,7 +128,7 @@ class EpisodeResult:
 @dataclass
 class CollectReport:
     out: Path
-    episodes: list[EpisodeResult] = field(default_factory=list)
+    episodes: list[CollectedEpisode] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
         eps = self.episodes
@@ -165,7 +167,8 @@ class CollectTruth:
     def load(cls, episode_dir: str | Path) -> CollectTruth:
         d = np.load(Path(episode_dir) / TRUTH_ARRAYS)
         meta = json.loads((Path(episode_dir) / TRUTH_JSON).read_text())
-        return cls(float(d["latency_s"]), d["substep_ns"], tuple(meta["blocks"]), d["block_xy"], d["block_yaw"], d["effector"],
+        return cls(float(d["latency_s"]), d["substep_ns"], tuple(meta["blocks"]), d["block_xy"], d["block_yaw"],
+                   d["effector"],
                    d["target"], d["capture_substep"], d["capture_ns"], d["receive_ns"], d["robot_ns"], meta)
 
     @property
@@ -174,7 +177,8 @@ class CollectTruth:
 
     def state_at(self, substep: int) -> SimState:
         k = int(substep)
-        return SimState(self.blocks, self.block_xy[k], self.block_yaw[k], self.effector[k], self.target[k], k * C.TIME_STEP)
+        return SimState(self.blocks, self.block_xy[k], self.block_yaw[k], self.effector[k], self.target[k],
+                        k * C.TIME_STEP)
 
     def effector_at(self, t_ns: np.ndarray) -> np.ndarray:
         t = np.asarray(t_ns, np.float64)
@@ -225,7 +229,8 @@ def noisy_text(text: str, rng: np.random.Generator) -> str:
             i = long[int(rng.integers(len(long)))]
             w = words[i]
             j = int(rng.integers(1, len(w) - 1))
-            words[i] = (w[:j] + w[j + 1] + w[j] + w[j + 2:]) if kind == 1 else (w[:j] + w[j + 1:]) if kind == 2 else (w[:j] + w[j] + w[j:])
+            swapped, dropped, doubled = w[:j] + w[j + 1] + w[j] + w[j + 2:], w[:j] + w[j + 1:], w[:j] + w[j] + w[j:]
+            words[i] = swapped if kind == 1 else dropped if kind == 2 else doubled
             return " ".join(words)
     if kind == 4:
         return text[0].upper() + text[1:] + str(rng.choice([".", "!", " .", "..."]))
@@ -239,7 +244,8 @@ class _Span:
     end_frame: int
 
 
-def _spans(behaviours: list[Behaviour], capture_substep: np.ndarray, sizes: tuple[int, ...], min_frames: int) -> list[_Span]:
+def _spans(behaviours: list[Behaviour], capture_substep: np.ndarray, sizes: tuple[int, ...],
+           min_frames: int) -> list[_Span]:
     out = []
     last = capture_substep.size - 1
     for size in sizes:
@@ -268,7 +274,8 @@ def make_labels(episode_id: str, behaviours: list[Behaviour], truth: CollectTrut
     rows: dict[str, list] = {c: [] for c in LABEL_COLUMNS}
     truths = []
     for j, (horizon, span) in enumerate(picked):
-        parts = [generate(rng, "ltdata", b.condition.wording(tuple(b.task.start_xy), b.task.avoid)) for b in span.behaviours]
+        parts = [generate(rng, "ltdata", b.condition.wording(tuple(b.task.start_xy),
+                                                             b.task.avoid)) for b in span.behaviours]
         clean = parts[0]
         for p in parts[1:]:
             clean += str(rng.choice(MEDIUM_JOINERS)) + p
@@ -282,7 +289,8 @@ def make_labels(episode_id: str, behaviours: list[Behaviour], truth: CollectTrut
         truths.append({
             "label_id": label_id, "horizon": horizon, "behaviours": [b.index for b in span.behaviours],
             "conditions": [asdict(b.condition) for b in span.behaviours], "start_frame": span.start_frame,
-            "end_frame": span.end_frame, "start_substep": span.behaviours[0].start, "end_substep": span.behaviours[-1].end,
+            "end_frame": span.end_frame, "start_substep": span.behaviours[0].start,
+            "end_substep": span.behaviours[-1].end,
             "instruction": text, "clean_instruction": clean, "noisy": noisy, "success": all(each), "each_success": each,
         })
     table = pa.table({c: pa.array(rows[c], pa.int64() if c.endswith("_frame") else pa.string()) for c in LABEL_COLUMNS})
@@ -305,7 +313,7 @@ def _fingerprint(task: EpisodeTask) -> str:
     return fingerprint({"collect": cfg, "index": task.index, "duration_s": task.duration_s, "version": COLLECT_VERSION})
 
 
-def _done(task: EpisodeTask, fp: str) -> EpisodeResult | None:
+def _done(task: EpisodeTask, fp: str) -> CollectedEpisode | None:
     manifest = task.out / RAW_DIR / task.episode_id / MANIFEST
     labels = task.out / LABELS_DIR / f"{task.episode_id}.csv"
     if not (manifest.exists() and labels.exists()):
@@ -313,7 +321,7 @@ def _done(task: EpisodeTask, fp: str) -> EpisodeResult | None:
     extra = json.loads(manifest.read_text()).get("extra", {})
     if extra.get("fingerprint") != fp:
         return None
-    return EpisodeResult(task.episode_id, wall_s=0.0, render_s=0.0, resumed=True, **extra["result"])
+    return CollectedEpisode(task.episode_id, wall_s=0.0, render_s=0.0, resumed=True, **extra["result"])
 
 
 def _rate_mask(n: int, rate_hz: float) -> np.ndarray:
@@ -325,7 +333,7 @@ def _rate_mask(n: int, rate_hz: float) -> np.ndarray:
     return mask
 
 
-def record_episode(task: EpisodeTask) -> EpisodeResult:
+def record_episode(task: EpisodeTask) -> CollectedEpisode:
     """Simulate, record and label one episode (resumed when an identical one is already written)."""
     cfg = task.config
     fp = _fingerprint(task)
@@ -367,7 +375,8 @@ def record_episode(task: EpisodeTask) -> EpisodeResult:
                 if command[s]:
                     env.set_target(operator.act(state, s))
                     state = replace(state, target_xy=env.state().target_xy)
-                block_xy[s], block_yaw[s], effector[s], target[s] = state.block_xy, state.block_yaw, state.effector_xy, state.target_xy
+                block_xy[s], block_yaw[s] = state.block_xy, state.block_yaw
+                effector[s], target[s] = state.effector_xy, state.target_xy
                 if sample[s]:
                     joints = env.joint_positions()
                     writer.add_robot_sample(int(substep_ns[s]), state.effector_xy, state.target_xy,
@@ -376,14 +385,16 @@ def record_episode(task: EpisodeTask) -> EpisodeResult:
                     t0 = time.perf_counter()
                     rgb = env.render_rgb(size)
                     render_s += time.perf_counter() - t0
-                    r = max(int(substep_ns[s]) + int(round(cfg.latency_s * 1e9)) + int(jitter[s // every_frame]), last_receive + 1)
+                    r = max(int(substep_ns[s]) + int(round(cfg.latency_s * 1e9)) + int(jitter[s // every_frame]),
+                            last_receive + 1)
                     cam.add_frame(rgb, r)
                     last_receive = r
                     captured.append(s)
                     receive.append(r)
             operator.close(state, n - 1)
             capture_substep = np.asarray(captured, np.int64)
-            truth = CollectTruth(cfg.latency_s, substep_ns, env.blocks, block_xy, block_yaw, effector, target, capture_substep,
+            truth = CollectTruth(cfg.latency_s, substep_ns, env.blocks, block_xy, block_yaw, effector, target,
+                                 capture_substep,
                                  substep_ns[capture_substep], np.asarray(receive, np.int64), substep_ns[sample], {})
             labels, label_truth = make_labels(task.episode_id, operator.behaviours, truth, cfg, label_rng)
             outcomes: dict[str, int] = {}
@@ -391,11 +402,13 @@ def record_episode(task: EpisodeTask) -> EpisodeResult:
                 outcomes[b.outcome] = outcomes.get(b.outcome, 0) + 1
             counts = {"sim_s": (n - 1) * C.TIME_STEP, "behaviours": len(operator.behaviours), "outcomes": outcomes,
                       "labels": labels.num_rows, "frames": int(capture_substep.size)}
-            np.savez_compressed(writer.tmp_dir / TRUTH_ARRAYS, latency_s=cfg.latency_s, substep_ns=substep_ns, block_xy=block_xy,
+            np.savez_compressed(writer.tmp_dir / TRUTH_ARRAYS, latency_s=cfg.latency_s, substep_ns=substep_ns,
+                                block_xy=block_xy,
                                 block_yaw=block_yaw, effector=effector, target=target, capture_substep=capture_substep,
                                 capture_ns=truth.capture_ns, receive_ns=truth.receive_ns, robot_ns=truth.robot_ns)
             atomic_write_json(writer.tmp_dir / TRUTH_JSON, {
-                "episode_id": task.episode_id, "blocks": list(env.blocks), "latency_s": cfg.latency_s, "jitter_s": cfg.jitter_s,
+                "episode_id": task.episode_id, "blocks": list(env.blocks), "latency_s": cfg.latency_s,
+                "jitter_s": cfg.jitter_s,
                 "drop_rate": cfg.drop_rate, "time_step_s": C.TIME_STEP, "epoch_ns": epoch,
                 "prompts": [{"kind": p.kind, "text": p.text, "start_substep": p.start} for p in operator.prompts],
                 "behaviours": [_behaviour_dict(b) for b in operator.behaviours], "labels": label_truth,
@@ -408,7 +421,7 @@ def record_episode(task: EpisodeTask) -> EpisodeResult:
             })
     finally:
         env.close()
-    return EpisodeResult(task.episode_id, wall_s=time.perf_counter() - t_wall, render_s=render_s, **counts)
+    return CollectedEpisode(task.episode_id, wall_s=time.perf_counter() - t_wall, render_s=render_s, **counts)
 
 
 def _behaviour_dict(b: Behaviour) -> dict[str, Any]:
@@ -420,16 +433,21 @@ def _behaviour_dict(b: Behaviour) -> dict[str, Any]:
 
 
 def collect(out: str | Path, cfg: CollectConfig, *, executor: Executor | None = None,
-            progress: Callable[[EpisodeResult], None] | None = None) -> CollectReport:
+            progress: Callable[[CollectedEpisode], None] | None = None) -> CollectReport:
     """Collect every episode of the plan under `out` (raw/ and labels/); finished ones are kept."""
     cfg.validate()
     out = Path(out).resolve()
     remove_leftover_dirs(out / RAW_DIR)  # of a collection that crashed
     tasks = [EpisodeTask(out, cfg, i, eid, dur) for i, (eid, dur) in enumerate(cfg.episode_plan())]
-    report = CollectReport(out)
-    for result in (executor or LocalExecutor(1)).map_unordered(record_episode, tasks):
-        report.episodes.append(result)
+    return CollectReport(out, run_episodes(record_episode, tasks, executor, progress))
+
+
+def run_episodes(record: Callable[[Any], Any], tasks: list[Any], executor: Executor | None,
+                 progress: Callable[[Any], None] | None) -> list[Any]:
+    """Record every task's episode over the executor (as they finish: `progress`); sorted by episode id."""
+    done = []
+    for result in (executor or LocalExecutor(1)).map_unordered(record, tasks):
+        done.append(result)
         if progress:
             progress(result)
-    report.episodes.sort(key=lambda e: e.episode_id)
-    return report
+    return sorted(done, key=lambda e: e.episode_id)

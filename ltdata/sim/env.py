@@ -21,8 +21,9 @@ Besides `reset`/`step`, callers that record at physics rate (the sim collector) 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any, Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np

@@ -3,8 +3,8 @@
 Every episode's seed is derived from (seed, family, episode index) and each reset builds a fresh
 world, so the same seed gives the same episodes and numbers whatever the number of workers. The
 env runs in parity mode by default: the public benchmark's tasks, resets, looks and instructions,
-201 steps at most (its eval loop's allowance). SPL (Anderson et al. 2018) = mean_i S_i * l_i / max(p_i, l_i) with p_i the
-commanded effector path and l_i `Task.shortest_path` at reset (docs/eval.md).
+201 steps at most (its eval loop's allowance). SPL (Anderson et al. 2018) = mean_i S_i * l_i / max(p_i, l_i)
+with p_i the commanded effector path and l_i `Task.shortest_path` at reset (docs/eval.md).
 """
 
 from __future__ import annotations
@@ -12,9 +12,10 @@ from __future__ import annotations
 import math
 import multiprocessing
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -59,12 +60,17 @@ class EpisodeJob:
 
     @property
     def seed(self) -> int:
-        fam = ALL_FAMILIES.index(self.family)
-        return int(np.random.SeedSequence([self.config.seed, fam, self.index]).generate_state(1)[0])
+        return episode_seed(self.config.seed, self.family, self.index)
+
+
+def episode_seed(seed: int, family: str, index: int) -> int:
+    """The reset seed of evaluation episode `index` of `family` (oracle collection uses it too, so a
+    policy can be evaluated on the very scenes and instructions it was trained on)."""
+    return int(np.random.SeedSequence([seed, ALL_FAMILIES.index(family), index]).generate_state(1)[0])
 
 
 @dataclass(frozen=True)
-class EpisodeResult:
+class EvalEpisode:
     family: str
     index: int
     seed: int
@@ -99,7 +105,7 @@ class FamilyReport:
 class EvalReport:
     config: EvalConfig
     families: list[FamilyReport]
-    episodes: list[EpisodeResult] = field(repr=False)
+    episodes: list[EvalEpisode] = field(repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -136,7 +142,8 @@ def make_policy(spec: str, env: LanguageTableEnv | None, seed: int, device: str 
         return OraclePolicy(env)
     path = Path(spec)
     if not path.exists():
-        raise LtdataError(f"policy {spec!r} is neither {' nor '.join(BUILTIN_POLICIES)} nor an existing checkpoint path")
+        raise LtdataError(f"policy {spec!r} is neither {' nor '.join(BUILTIN_POLICIES)} "
+                          "nor an existing checkpoint path")
     from ..policy.checkpoint import load_policy
 
     return load_policy(path, device=device)
@@ -150,7 +157,8 @@ def check_policy(policy: Policy, env: LanguageTableEnv) -> None:
     known = set(env.observation_space.spaces)
     missing = [k for k in policy.observation_keys if k not in known]
     if missing:
-        raise LtdataError(f"policy reads observation(s) {', '.join(missing)}; the simulator has {', '.join(sorted(known))}")
+        raise LtdataError(f"policy reads observation(s) {', '.join(missing)}; "
+                          f"the simulator has {', '.join(sorted(known))}")
     size = tuple(policy.image_size)
     if SIM_RGB in policy.observation_keys and (len(size) != 2 or min(size) < 8):
         raise LtdataError(f"policy declares an image size of {size}; expected (height, width)")
@@ -193,7 +201,7 @@ def _share_cpu_threads(workers: int) -> None:
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))
 
 
-def run_episode(job: EpisodeJob) -> EpisodeResult:
+def run_episode(job: EpisodeJob) -> EvalEpisode:
     """One seeded episode: reset, act until success or max_steps."""
     cfg = job.config
     env, policy = _worker_setup(cfg, job.seed, job.factory)
@@ -207,7 +215,7 @@ def run_episode(job: EpisodeJob) -> EpisodeResult:
     path, success, steps = 0.0, False, 0
     target = start.target_xy
     native = tuple(policy.image_size) == (C.IMAGE_HEIGHT, C.IMAGE_WIDTH)
-    for steps in range(1, cfg.max_steps + 1):
+    for steps in range(1, cfg.max_steps + 1):  # noqa: B007 (the count is the result)
         view = {k: obs[k] for k in policy.observation_keys}
         if SIM_RGB in view and not native:
             view[SIM_RGB] = env.render_rgb(tuple(policy.image_size))
@@ -220,30 +228,22 @@ def run_episode(job: EpisodeJob) -> EpisodeResult:
         if success:
             break
     video = _write_video(Path(cfg.video_dir), job, frames, env.control_rate_hz) if record else None
-    return EpisodeResult(job.family, job.index, job.seed, env.task.condition.label(), env.instruction, bool(success),
+    return EvalEpisode(job.family, job.index, job.seed, env.task.condition.label(), env.instruction, bool(success),
                          steps, path, shortest, video)
 
 
 def _write_video(folder: Path, job: EpisodeJob, frames: list[np.ndarray], fps: float) -> str:
-    import av
+    from ..video import write_rgb_video
 
     folder.mkdir(parents=True, exist_ok=True)
     final = folder / f"{job.family}_{job.index:03d}.mp4"
     tmp = folder / f".{final.name}.{os.getpid()}.tmp.mp4"
-    with av.open(str(tmp), "w") as container:
-        stream = container.add_stream("libx264", rate=int(round(fps)))
-        stream.height, stream.width = frames[0].shape[:2]
-        stream.pix_fmt = "yuv420p"
-        for f in frames:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
+    write_rgb_video(tmp, frames, int(round(fps)))
     os.replace(tmp, final)
     return str(final)
 
 
-def evaluate(cfg: EvalConfig, progress: Callable[[EpisodeResult], None] | None = None,
+def evaluate(cfg: EvalConfig, progress: Callable[[EvalEpisode], None] | None = None,
              policy_factory: PolicyFactory | None = None) -> EvalReport:
     """Run every (family, episode) job over `cfg.workers` processes; `policy_factory` overrides cfg.policy."""
     families = check_families(cfg.families)
@@ -263,7 +263,7 @@ def evaluate(cfg: EvalConfig, progress: Callable[[EpisodeResult], None] | None =
     return EvalReport(cfg, [_summarise(cfg, fam, [r for r in results if r.family == fam]) for fam in families], results)
 
 
-def _summarise(cfg: EvalConfig, family: str, results: list[EpisodeResult]) -> FamilyReport:
+def _summarise(cfg: EvalConfig, family: str, results: list[EvalEpisode]) -> FamilyReport:
     n = len(results)
     wins = sum(r.success for r in results)
     spl = np.array([r.spl for r in results], float)

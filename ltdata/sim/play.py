@@ -79,7 +79,8 @@ class Prompt:
 
 def usable(s: SimState, block: str) -> bool:
     x, y = s.xy(block)
-    return TARGET_X[0] + REACH_INSET <= x <= TARGET_X[1] - REACH_INSET and TARGET_Y[0] + REACH_INSET <= y <= TARGET_Y[1] - REACH_INSET
+    return (TARGET_X[0] + REACH_INSET <= x <= TARGET_X[1] - REACH_INSET
+            and TARGET_Y[0] + REACH_INSET <= y <= TARGET_Y[1] - REACH_INSET)
 
 
 def _reachable(task: Task, s: SimState) -> bool:
@@ -135,7 +136,8 @@ def plan_prompt(kind: str, s: SimState, rng: np.random.Generator) -> list[Condit
     if kind == "corners":
         corners = list(CORNERS)
         rng.shuffle(corners)
-        return [Condition("block2absolutelocation", b, where=w) for b, w in zip(blocks, corners[: int(rng.integers(2, 5))])]
+        picked = corners[: int(rng.integers(2, 5))]
+        return [Condition("block2absolutelocation", b, where=w) for b, w in zip(blocks, picked)]
     if kind in ("square", "triangle"):
         a, b, c, *rest = blocks + [None] * 3
         out = [Condition("block2blockrelativelocation", b, a, "right")]
@@ -146,12 +148,14 @@ def plan_prompt(kind: str, s: SimState, rng: np.random.Generator) -> list[Condit
         return out
     if kind == "gather":
         first, others = blocks[0], blocks[1: int(rng.integers(2, 4))]
-        return [Condition("block2absolutelocation", first, where="center")] + [Condition("block2block", b, first) for b in others]
+        return ([Condition("block2absolutelocation", first, where="center")]
+                + [Condition("block2block", b, first) for b in others])
     # spread: separate the most crowded block, then push a few blocks away from the middle
     centre = np.mean([s.xy(b) for b in blocks], axis=0)
     out = []
     for b in blocks[: int(rng.integers(2, 4))]:
-        out.append(Condition("block2relativelocation", b, where=_direction_name(s.xy(b) - centre + rng.normal(0, 0.02, 2)),
+        away = _direction_name(s.xy(b) - centre + rng.normal(0, 0.02, 2))
+        out.append(Condition("block2relativelocation", b, where=away,
                              distance="near"))
     pairs = sorted((float(np.hypot(*(s.xy(a) - s.xy(b)))), a, b) for a in blocks for b in blocks if a != b)
     if pairs and pairs[0][0] < C.SEPARATE_NEIGHBOUR:
@@ -244,8 +248,10 @@ class PlayOperator:
         if substep >= self._leg[3]:
             task, rate = self._current.task, self.params.plan_hz
             f, phase = self._wobble
-            k = 1.0 + self.params.speed_wobble * np.sin(2 * np.pi * f * (substep - self._current.start) * C.TIME_STEP + phase)
-            push = replace(self._push, approach_speed=self._push.approach_speed * k, push_speed=self._push.push_speed * k)
+            t = (substep - self._current.start) * C.TIME_STEP
+            k = 1.0 + self.params.speed_wobble * np.sin(2 * np.pi * f * t + phase)
+            push = replace(self._push, approach_speed=self._push.approach_speed * k,
+                           push_speed=self._push.push_speed * k)
             goal = next_target(task, s, rate, push)
             self._leg = (s.target_xy.copy(), goal, substep, substep + self._substeps(1.0 / rate))
         a, z, t0, t1 = self._leg

@@ -19,8 +19,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from ..extras import pybullet as p
 
+from ..extras import pybullet as p
 from . import constants as C
 from .blocks import create_visual
 from .scene import add_static_scene, head_visual, tip_visual
@@ -150,7 +150,8 @@ class FastRenderer:
             mesh = simplified_mesh(filename.decode(), C.ARM_RENDER_GRID_M / max(dims))
             if mesh is not None:
                 verts, idx, normals = mesh
-                return p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=idx, normals=normals, meshScale=dims, **kw)
+                return p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=idx, normals=normals, meshScale=dims,
+                                           **kw)
             return p.createVisualShape(p.GEOM_MESH, fileName=filename.decode(), meshScale=dims, **kw)
         raise ValueError(f"unsupported visual geometry {geom}")
 

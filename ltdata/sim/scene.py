@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import math
 
-from ..extras import pybullet as p
 import pybullet_data
 
+from ..extras import pybullet as p
 from ..workspace import BOARD_CENTER, BOARD_SIZE
 from . import constants as C
 

@@ -47,7 +47,8 @@ class Layout:
         pose = np.asarray(self.block_pose, float)
         shapes = (pose.shape, np.asarray(self.joints).shape, np.asarray(self.target_xy).shape)
         if shapes != ((len(self.blocks), 7), (6,), (2,)):
-            raise LtdataError(f"layout: expected {len(self.blocks)} block poses of 7 numbers, 6 joints and a 2-d target,"
+            raise LtdataError(f"layout: expected {len(self.blocks)} block poses of 7 numbers, 6 joints and a 2-d "
+                              "target,"
                               f" got shapes {shapes}")
         if self.effector_pose is not None and np.asarray(self.effector_pose).shape != (7,):
             raise LtdataError("layout: the effector pose has 7 numbers (x, y, z, qx, qy, qz, qw)")

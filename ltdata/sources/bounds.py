@@ -15,11 +15,11 @@ import numpy as np
 
 from ..config import InputsConfig
 from ..errors import RejectError
-from ..schema import Reason, Reject
+from ..schema import Reason, Reject, Stage
 from ..workspace import TARGET_X, TARGET_Y
 from .robot_log import RobotLog
 
-STAGE = "ingest"
+STAGE = Stage.INGEST
 
 
 def position_box(cfg: InputsConfig) -> tuple[float, float, float, float]:

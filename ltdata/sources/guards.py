@@ -14,9 +14,9 @@ from pathlib import Path
 
 from ..config import InputsConfig
 from ..errors import RejectError
-from ..schema import Reason
+from ..schema import Reason, Stage
 
-STAGE = "ingest"
+STAGE = Stage.INGEST
 _KINDS = {stat.S_IFCHR: "a character device", stat.S_IFBLK: "a block device", stat.S_IFIFO: "a FIFO",
           stat.S_IFSOCK: "a socket", stat.S_IFDIR: "a directory"}
 

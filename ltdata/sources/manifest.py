@@ -19,9 +19,9 @@ from pydantic_core import PydanticCustomError
 
 from ..errors import RejectError
 from ..ids import id_problem
-from ..schema import RAW_FORMAT, RAW_VERSION, Reason
+from ..schema import RAW_FORMAT, RAW_VERSION, Reason, Stage
 
-STAGE = "ingest"
+STAGE = Stage.INGEST
 ROBOT_LOG_FORMATS = ("parquet", "csv", "jsonl", "mcap")
 MAX_MANIFEST_BYTES = 4 << 20
 MAX_LATENCY_MS = 10_000.0

@@ -23,12 +23,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .. import video
 from ..config import InputsConfig
 from ..errors import RejectError
 from ..ids import check_id
 from ..schema import RAW_FORMAT, RAW_VERSION, ROBOT_TIME, Reason, Reject
 from ..store import atomic_write_json, new_tmp_dir, replace_dir
-from .guards import EpisodeFiles, printable
+from .guards import STAGE, EpisodeFiles, printable
 from .manifest import MAX_MANIFEST_BYTES, parse_manifest
 
 MANIFEST = "manifest.json"
@@ -105,14 +106,14 @@ def read_manifest(episode_dir: Path, inputs: InputsConfig | None = None) -> RawE
     episode_dir = Path(episode_dir)
     path = episode_dir / MANIFEST
     if not path.exists() and not path.is_symlink():
-        raise RejectError("ingest", printable(path), "", Reason.MISSING_FILE, "no manifest.json in episode directory")
+        raise RejectError(STAGE, printable(path), "", Reason.MISSING_FILE, "no manifest.json in episode directory")
     files = EpisodeFiles(episode_dir, path, cfg)
     files.file(MANIFEST, "manifest", MAX_MANIFEST_BYTES / (1 << 20))
     try:
         with open(path, "rb") as fh:
             data = fh.read(MAX_MANIFEST_BYTES + 1)
     except OSError as exc:
-        raise RejectError("ingest", printable(path), "manifest", Reason.BAD_MANIFEST,
+        raise RejectError(STAGE, printable(path), "manifest", Reason.BAD_MANIFEST,
                           f"unreadable manifest: {exc.strerror}") from None
     m = parse_manifest(path, data)
     file = files.file
@@ -166,7 +167,7 @@ def discover_episodes(raw_dir: Path) -> Discovery:
     seen: set[str] = set()
 
     def note(folder: Path, message: str) -> None:
-        found.notes.append(Reject("ingest", printable(folder), "", Reason.NOT_AN_EPISODE.value, message))
+        found.notes.append(Reject(STAGE, printable(folder), "", Reason.NOT_AN_EPISODE.value, message))
 
     def visit(folder: Path, depth: int) -> bool | None:
         """Whether `folder` holds an episode (None: already visited)."""
@@ -178,7 +179,7 @@ def discover_episodes(raw_dir: Path) -> Discovery:
             try:
                 str(folder).encode("utf-8")
             except UnicodeEncodeError:
-                found.problems.append(RejectError("ingest", printable(folder), "", Reason.INVALID_ID,
+                found.problems.append(RejectError(STAGE, printable(folder), "", Reason.INVALID_ID,
                                                   "folder name is not valid UTF-8 (rename it)"))
                 return True
             found.dirs.append(folder)
@@ -190,7 +191,7 @@ def discover_episodes(raw_dir: Path) -> Discovery:
             children = sorted((p for p in folder.iterdir() if not p.name.startswith(".") and p.is_dir()),
                               key=lambda p: os.fsencode(p.name))
         except OSError as exc:
-            found.problems.append(RejectError("ingest", printable(folder), "", Reason.UNREADABLE,
+            found.problems.append(RejectError(STAGE, printable(folder), "", Reason.UNREADABLE,
                                               f"cannot list folder: {exc.strerror}"))
             return False
         held = {child: visit(child, depth + 1) for child in children}
@@ -222,7 +223,7 @@ def screen_episodes(dirs: list[Path], inputs: InputsConfig) -> tuple[list[RawEpi
             continue
         if raw.episode_id in first:
             problems.append(RejectError(
-                "ingest", str(raw.manifest_path), "episode_id", Reason.DUPLICATE_EPISODE,
+                STAGE, str(raw.manifest_path), "episode_id", Reason.DUPLICATE_EPISODE,
                 f"episode id {raw.episode_id!r} is also used by {first[raw.episode_id]}, which is kept (the first "
                 f"by path); {folder} is not ingested (give it another id)"))
             continue
@@ -237,42 +238,32 @@ def screen_episodes(dirs: list[Path], inputs: InputsConfig) -> tuple[list[RawEpi
 class RawCameraWriter:
     """Encodes frames to a video file and records one receive time per frame."""
 
-    def __init__(self, path: Path, fps: float, width: int, height: int, codec: str, bit_rate: int | None, crf: int | None):
-        import av
-
+    def __init__(self, path: Path, fps: float, width: int, height: int, codec: str, bit_rate: int | None,
+                 crf: int | None):
         self.path = path
-        self._container = av.open(str(path), "w")
+        self._container = video.open_output(path)
         rate = Fraction(fps).limit_denominator(1001)
-        self._stream = self._container.add_stream(codec, rate=rate)
-        self._stream.width = width
-        self._stream.height = height
-        self._stream.pix_fmt = "yuv420p"
-        self._stream.time_base = 1 / rate
         options = {}
-        if bit_rate:
-            self._stream.bit_rate = bit_rate
-        elif crf is not None and codec in ("libx264", "h264", "libx265"):
+        if not bit_rate and crf is not None and codec in ("libx264", "h264", "libx265"):
             options["crf"] = str(crf)
         if codec in ("libx264", "h264"):
             options.setdefault("preset", "veryfast")
             options["bf"] = "0"
-        self._stream.options = options
+        self._stream = video.add_video_stream(self._container, codec, rate, width, height, time_base=1 / rate,
+                                              options=options, bit_rate=bit_rate)
         self._receive: list[int] = []
         self._hardware: list[int] = []
-        self._av = av
 
     def add_frame(self, rgb: np.ndarray, receive_time: int, hardware_time: int | None = None) -> None:
-        frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+        frame = video.rgb_frame(rgb)
         frame.pts = len(self._receive)
-        for packet in self._stream.encode(frame):
-            self._container.mux(packet)
+        video.encode(self._container, self._stream, frame)
         self._receive.append(int(receive_time))
         if hardware_time is not None:
             self._hardware.append(int(hardware_time))
 
     def close(self) -> tuple[list[int], list[int]]:
-        for packet in self._stream.encode():
-            self._container.mux(packet)
+        video.flush(self._container, self._stream)
         self._container.close()
         return self._receive, self._hardware
 
@@ -322,7 +313,8 @@ class RawEpisodeWriter:
             self.abort()
 
     def add_robot_sample(self, time: int, effector_xy, target_xy, **extra: float) -> None:
-        values = {"effector_x": effector_xy[0], "effector_y": effector_xy[1], "target_x": target_xy[0], "target_y": target_xy[1], **extra}
+        values = {"effector_x": effector_xy[0], "effector_y": effector_xy[1], "target_x": target_xy[0],
+                  "target_y": target_xy[1], **extra}
         n = len(self._log_times)
         for key, value in values.items():
             col = self._log_columns.setdefault(key, [float("nan")] * n)
@@ -364,7 +356,8 @@ class RawEpisodeWriter:
         if self._robot_table is not None:
             table = self._robot_table
         else:
-            table = pa.table({ROBOT_TIME: pa.array(self._log_times, pa.int64()), **{k: pa.array(v, pa.float64()) for k, v in self._log_columns.items()}})
+            columns = {k: pa.array(v, pa.float64()) for k, v in self._log_columns.items()}
+            table = pa.table({ROBOT_TIME: pa.array(self._log_times, pa.int64()), **columns})
         pq.write_table(table, self.tmp_dir / "robot.parquet")
         cameras = []
         for name, (writer, primary) in self._cameras.items():
@@ -373,7 +366,8 @@ class RawEpisodeWriter:
             if hardware:
                 cols[HARDWARE_TIME] = pa.array(hardware, pa.int64())
             pq.write_table(pa.table(cols), self.tmp_dir / f"{name}.frames.parquet")
-            cameras.append({"name": name, "path": f"{name}.mp4", "frame_times": f"{name}.frames.parquet", "primary": primary})
+            cameras.append({"name": name, "path": f"{name}.mp4", "frame_times": f"{name}.frames.parquet",
+                            "primary": primary})
         self.meta["robot_log"] = {"path": "robot.parquet", "format": "parquet"}
         self.meta["cameras"] = cameras
         atomic_write_json(self.tmp_dir / MANIFEST, self.meta)

@@ -5,6 +5,7 @@ Readers turn library exceptions into `RejectError`s that name the file and the r
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 from typing import Any
@@ -13,10 +14,10 @@ import numpy as np
 import pyarrow as pa
 
 from ..errors import RejectError
-from ..extras import install_line
-from ..schema import NS_PER_S, TIME_UNITS, Reason
+from ..extras import MissingExtraError, require_extra
+from ..schema import NS_PER_S, TIME_UNITS, Reason, Stage
 
-STAGE = "ingest"
+STAGE = Stage.INGEST
 
 
 def read_table(path: Path, fmt: str, *, topic: str = "") -> pa.Table:
@@ -66,17 +67,14 @@ def _read_mcap(path: Path, topic: str) -> pa.Table:
     Nested fields become dotted columns (``pose.position.x``).
     """
     try:
-        from mcap.reader import make_reader
-    except ImportError:  # each MCAP episode is a reject; the others go on
-        raise RejectError(STAGE, str(path), "", Reason.UNREADABLE,
-                          f"MCAP logs need the mcap package: {install_line('mcap')}") from None
+        make_reader = require_extra("mcap.reader", "mcap", "MCAP robot logs").make_reader
+    except MissingExtraError as exc:  # each MCAP episode is a reject; the others go on
+        raise RejectError(STAGE, str(path), "", Reason.UNREADABLE, str(exc)) from None
     decoders = []
-    try:
+    if importlib.util.find_spec("mcap_ros2") is not None:  # ROS 2 messages decode when it is installed
         from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
         decoders.append(Ros2DecoderFactory())
-    except ImportError:  # pragma: no cover
-        pass
     with open(path, "rb") as fh:
         reader = make_reader(fh, decoder_factories=decoders)
         summary = reader.get_summary()

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
+from .. import video
 from ..errors import RejectError
 from ..schema import Reason
 from .mp4_index import MP4_SUFFIXES, Mp4Track, cut_box, read_mp4_track
@@ -46,12 +47,10 @@ def _require_file(path: Path) -> None:
 
 
 def _open(path: Path):
-    import av
-
     _require_file(path)
     try:
-        container = av.open(str(path))
-    except (av.error.FFmpegError, OSError, UnicodeDecodeError) as exc:
+        container = video.open_input(path)
+    except (video.FFmpegError, OSError, UnicodeDecodeError) as exc:
         raise RejectError(STAGE, str(path), "", Reason.CORRUPT_CONTAINER, f"cannot open container: {exc}") from None
     if not container.streams.video:
         container.close()
@@ -101,8 +100,6 @@ class _Packets:
 
 
 def _demux(path: Path, container, stream) -> _Packets:
-    import av
-
     pts: list[int] = []
     end = 0
     try:
@@ -111,7 +108,7 @@ def _demux(path: Path, container, stream) -> _Packets:
                 continue
             pts.append(packet.pts)
             end = max(end, packet.pts + (packet.duration or 0))
-    except av.error.FFmpegError as exc:
+    except video.FFmpegError as exc:
         raise RejectError(STAGE, str(path), f"packet {len(pts)}", Reason.CORRUPT_CONTAINER,
                           f"truncated or corrupt container: {exc}") from None
     return _Packets(np.asarray(pts, np.int64), end)
@@ -180,8 +177,6 @@ def _video_info(path: Path, pts, time_base: tuple[int, int], width: int, height:
 
 def iter_grey(path: Path, width: int) -> Iterator[tuple[int, np.ndarray]]:
     """(pts, grey image about `width` wide) for every frame, reading the luma plane directly."""
-    import av
-
     container = _open(path)
     try:
         stream = container.streams.video[0]
@@ -197,7 +192,7 @@ def iter_grey(path: Path, width: int) -> Iterator[tuple[int, np.ndarray]]:
                 if step is None:
                     step = max(1, luma.shape[1] // width)
                 yield frame.pts, luma[::step, ::step]
-        except av.error.FFmpegError as exc:
+        except video.FFmpegError as exc:
             raise RejectError(STAGE, str(path), "decode", Reason.DECODE_ERROR, f"cannot decode: {exc}") from None
     finally:
         container.close()

@@ -8,8 +8,11 @@ stretch of steps with the same non-empty instruction. The store then reads these
 ingested ones, so `ltdata publish` and `ltdata relabel-join` work on them unchanged.
 
 Keys default to the public Language-Table schema; `[rlds_import]` in the pipeline maps other
-Open-X datasets. Episodes with bad values are rejected with their split and index (never
-dropped silently): read = imported + rejected, checked at the end.
+Open-X datasets (checked and read by ``formats.rlds.mapping``). Each episode is one task of the
+executor (``map_ordered``): a worker validates it and writes its directory beside its place; the
+parent, in read order, renames it into place or rejects it. Episodes with bad values are
+rejected with their split and index (never dropped silently): read = imported + rejected, checked
+at the end.
 """
 
 from __future__ import annotations
@@ -17,27 +20,28 @@ from __future__ import annotations
 import json
 import re
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from .. import schema
-from ..config import Pipeline, RldsImportConfig
-from ..errors import LtdataError, RejectError, StrictError
+from ..config import LabelsConfig, Pipeline, RldsImportConfig
+from ..errors import InputError, LtdataError, RejectError, StrictError
+from ..executor import Executor, LocalExecutor
 from ..formats import rlds
+from ..formats.rlds.mapping import EpisodeArrays, Layout, check_features, episode_arrays
+from ..formats.rlds.spec import SPLIT_ALIASES
 from ..labels.text import clean_text
-from ..schema import NS_PER_S, Reason, Reject
+from ..progress import Progress, report
+from ..schema import NS_PER_S, Reason, Reject, Stage
 from ..store import (
-    EPISODE_META,
-    EPISODES_FILE,
     FRAME_SCHEMA,
-    RUNS_FILE,
-    SEGMENTS_FILE,
+    EpisodeFiles,
     FrameSource,
     Store,
     StoreInfo,
@@ -53,178 +57,17 @@ from ..sync.align import Aligned
 from .ingest import EPISODE_TABLE_SCHEMA, RUN_TABLE_SCHEMA, run_rows, steps_table
 from .relabel_join import LABEL_SCHEMA, merge_segments
 
-STAGE = "ingest_rlds"
+STAGE = Stage.INGEST_RLDS
 LATENCY_METHOD = "rlds"  # frames come already paired with their steps: no latency was applied
-
-
-# ---------------------------------------------------------------------------- what the dataset holds
-
-
-@dataclass(frozen=True)
-class Layout:
-    """The validated mapping of one dataset's features onto the store."""
-
-    image: str
-    height: int | None
-    width: int | None
-    encoding: str
-    effector: str
-    target: str
-    action: str
-    instruction: str
-    instruction_bytes: bool  # int32 UTF-8 bytes (Language-Table) vs a string feature (Open-X)
-    episode_id: str | None  # flattened top-level path, None: <split>-<index>
-
-
-def _paths(feature: Any, prefix: str = "") -> list[str]:
-    tfds = rlds._tfds()
-    if isinstance(feature, tfds.features.Dataset):
-        feature = feature.feature
-    if isinstance(feature, tfds.features.FeaturesDict):
-        return [p for k in sorted(feature.keys()) for p in _paths(feature[k], f"{prefix}{k}/")]
-    return [prefix[:-1]]
-
-
-def _missing(ds_dir: Path, what: str, key: str, features: Any) -> LtdataError:
-    have = _paths(rlds.feature_at(features, schema.RLDS_STEPS)) if rlds.feature_at(features, schema.RLDS_STEPS) else []
-    return LtdataError(f"{ds_dir / 'features.json'}: no step feature {key!r} ([rlds_import].{what} in the pipeline); "
-                       f"the steps hold: {', '.join(have) or 'nothing'}")
-
-
-def _vector(ds_dir: Path, features: Any, what: str, key: str, dims: list[int]) -> str:
-    tfds = rlds._tfds()
-    f = rlds.feature_at(features, f"{schema.RLDS_STEPS}/{key}")
-    if f is None:
-        raise _missing(ds_dir, what, key, features)
-    shape = getattr(f, "shape", None)
-    if not isinstance(f, tfds.features.Tensor) or shape is None or len(shape) != 1 or not np.issubdtype(f.np_dtype, np.number):
-        raise LtdataError(f"{ds_dir / 'features.json'}: step feature {key!r} is {f!r}; expected a 1-D numeric tensor")
-    if len(dims) != 2 or shape[0] is None or max(dims) >= shape[0] or min(dims) < 0:
-        raise LtdataError(f"{ds_dir / 'features.json'}: step feature {key!r} has shape {shape}; [rlds_import].{what}_dims "
-                          f"{dims} must pick 2 of its components")
-    return key
-
-
-def check_features(ds_dir: Path, builder: Any, cfg: RldsImportConfig) -> Layout:
-    """Fail early, naming features.json and the key, when the dataset does not hold what the mapping says."""
-    tfds = rlds._tfds()
-    features = builder.info.features
-    steps = rlds.feature_at(features, schema.RLDS_STEPS)
-    if not isinstance(steps, tfds.features.Dataset):
-        raise LtdataError(f"{ds_dir / 'features.json'}: no {schema.RLDS_STEPS!r} sequence; not an RLDS dataset")
-    img = rlds.feature_at(features, f"{schema.RLDS_STEPS}/{cfg.image}")
-    if img is None:
-        raise _missing(ds_dir, "image", cfg.image, features)
-    if not isinstance(img, tfds.features.Image) or img.shape[-1] != 3:
-        raise LtdataError(f"{ds_dir / 'features.json'}: step feature {cfg.image!r} is {img!r}; expected a 3-channel Image")
-    effector = _vector(ds_dir, features, "effector", cfg.effector, cfg.effector_dims)
-    target = _vector(ds_dir, features, "effector", cfg.effector_target, cfg.effector_dims) if cfg.effector_target else effector
-    action = _vector(ds_dir, features, "action", cfg.action, cfg.action_dims)
-    instr = rlds.feature_at(features, f"{schema.RLDS_STEPS}/{cfg.instruction}")
-    if instr is None:
-        raise _missing(ds_dir, "instruction", cfg.instruction, features)
-    if isinstance(instr, tfds.features.Text):
-        as_bytes = False
-    elif isinstance(instr, tfds.features.Tensor) and len(instr.shape) == 1 and np.issubdtype(instr.np_dtype, np.integer):
-        as_bytes = True
-    else:
-        raise LtdataError(f"{ds_dir / 'features.json'}: step feature {cfg.instruction!r} is {instr!r}; expected a string "
-                          f"or int32[{schema.INSTRUCTION_LENGTH}] UTF-8 bytes")
-    if cfg.episode_id:
-        if rlds.feature_at(features, cfg.episode_id) is None:
-            raise LtdataError(f"{ds_dir / 'features.json'}: no episode feature {cfg.episode_id!r} ([rlds_import].episode_id)")
-        eid: str | None = cfg.episode_id
-    else:
-        eid = next((k for k in (schema.RLDS_EPISODE_ID, schema.RLDS_METADATA_EPISODE_ID)
-                    if rlds.feature_at(features, k) is not None), None)
-    h, w = img.shape[0], img.shape[1]
-    return Layout(cfg.image, h, w, img.encoding_format or "", effector, target, action, cfg.instruction, as_bytes, eid)
+IMPORT_VERSION = 2  # in the episode fingerprints: v2 keeps per-step reward and is_terminal (a re-import rewrites)
 
 
 # ---------------------------------------------------------------------------- one episode
 
 
-@dataclass
-class EpisodeArrays:
-    episode_id: str
-    images: list[bytes]
-    effector: np.ndarray
-    target: np.ndarray
-    action: np.ndarray
-    instructions: list[str]
-    encoding: str
-    width: int
-    height: int
-    extras: dict[str, Any] = field(default_factory=dict)  # reward / terminal summary, kept in episode.json
-
-
 def _safe_id(value: Any) -> str:
     text = value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("._") or "episode"
-
-
-def _image_format(data: bytes) -> str:
-    from PIL import Image
-    import io
-
-    return (Image.open(io.BytesIO(data)).format or "").lower()
-
-
-def episode_arrays(layout: Layout, cfg: RldsImportConfig, top: dict[str, Any], steps: dict[str, np.ndarray],
-                   eid: str, where: str) -> EpisodeArrays:
-    """Validated store values of one RLDS episode; RejectError names the split/index and step."""
-    n = len(steps.get(layout.action, []))
-    if n == 0:
-        raise RejectError(STAGE, where, "", Reason.TOO_SHORT, "episode has no steps")
-    images = [bytes(b) for b in steps[layout.image]]
-    first = images[0]
-    try:
-        from PIL import Image
-        import io
-
-        width, height = Image.open(io.BytesIO(first)).size
-    except Exception as exc:  # PIL raises many types for bad bytes
-        raise RejectError(STAGE, where, "step 0", Reason.DECODE_ERROR, f"{layout.image}: not a decodable image: {exc}") from None
-    if layout.height is not None and layout.width is not None:
-        height, width = layout.height, layout.width
-    for i, data in enumerate(images):
-        try:
-            rlds.check_image(data, height, width, where)
-        except RejectError as exc:
-            raise RejectError(STAGE, where, f"step {i}", exc.reject.reason, f"{layout.image}: {exc.reject.message}") from None
-    encoding = _image_format(first)
-
-    def vec(key: str, dims: list[int]) -> np.ndarray:
-        v = np.asarray(steps[key], np.float64)
-        if v.ndim != 2 or v.shape[0] != n:
-            raise RejectError(STAGE, where, "", Reason.BAD_FEATURE, f"{key}: shape {v.shape}, expected ({n}, d)")
-        v = v[:, dims]
-        bad = np.flatnonzero(~np.all(np.isfinite(v), axis=1))
-        if bad.size:
-            raise RejectError(STAGE, where, f"step {int(bad[0])}", Reason.NON_FINITE, f"{key} is NaN/inf")
-        return v
-
-    effector = vec(layout.effector, cfg.effector_dims)
-    target = vec(layout.target, cfg.effector_dims)
-    action = vec(layout.action, cfg.action_dims)
-    raw = steps[layout.instruction]
-    instructions = []
-    for i in range(n):
-        if layout.instruction_bytes:
-            instructions.append(rlds.instruction_text(raw[i], f"{where} step {i}"))
-        else:
-            value = raw[i]
-            try:
-                instructions.append(value.decode("utf-8") if isinstance(value, bytes) else str(value))
-            except UnicodeDecodeError as exc:
-                raise RejectError(STAGE, where, f"step {i}", Reason.BAD_FEATURE,
-                                  f"{layout.instruction}: not UTF-8: {exc}") from None
-    extras = {}
-    if schema.RLDS_REWARD in steps:
-        extras["reward_sum"] = float(np.sum(np.asarray(steps[schema.RLDS_REWARD], np.float64)))
-    if schema.RLDS_IS_TERMINAL in steps:
-        extras["is_terminal"] = bool(np.asarray(steps[schema.RLDS_IS_TERMINAL])[-1])
-    return EpisodeArrays(eid, images, effector, target, action, instructions, encoding, width, height, extras)
 
 
 def _aligned(ep: EpisodeArrays, camera: str, period_ns: int) -> Aligned:
@@ -250,8 +93,9 @@ def _record(ep: EpisodeArrays, aligned: Aligned, camera: str, period_ns: int, so
 
 
 def _write_episode(store: Store, ep: EpisodeArrays, aligned: Aligned, camera: str, period_ns: int,
-                   source: dict[str, Any], fp: str, runs: list[dict[str, Any]]) -> None:
-    """The episode directory, atomically: images, steps, frame table, episode.json."""
+                   source: dict[str, Any], fp: str, runs: list[dict[str, Any]]) -> Path:
+    """The episode directory written into a temp dir beside its place (images, steps, frame table,
+    episode.json); the parent renames it into place (`replace_dir`) or deletes it."""
     n = aligned.n_steps
     idx, time_ns = aligned.tick, aligned.time_ns
     frames = pa.Table.from_arrays(
@@ -262,11 +106,12 @@ def _write_episode(store: Store, ep: EpisodeArrays, aligned: Aligned, camera: st
     tmp = new_tmp_dir(final.parent, ep.episode_id)
     try:
         atomic_write_parquet(tmp / image_file, pa.table({rlds.IMAGE_COLUMN: pa.array(ep.images, pa.binary())}))
-        atomic_write_parquet(tmp / "steps.parquet", steps_table(ep.episode_id, aligned))
-        atomic_write_parquet(tmp / f"frames.{camera}.parquet", frames)
+        files = EpisodeFiles(tmp)
+        atomic_write_parquet(files.steps, steps_table(ep.episode_id, aligned))
+        atomic_write_parquet(files.frames(camera), frames)
         src = FrameSource("image_records", image_file, column=rlds.IMAGE_COLUMN, encoding=ep.encoding,
                           width=ep.width, height=ep.height)
-        atomic_write_json(tmp / EPISODE_META, {
+        atomic_write_json(files.meta, {
             "episode_id": ep.episode_id,
             "raw_dir": source["dataset"],
             "fingerprint": fp,
@@ -275,16 +120,17 @@ def _write_episode(store: Store, ep: EpisodeArrays, aligned: Aligned, camera: st
             "primary_camera": camera,
             "cameras": {camera: {"source": src.to_dict(), "codec": ep.encoding, "n_frames": n, "time_unit": "s",
                                  "clock": {"synthetic": "step index / control rate"},
-                                 "latency": {"latency_s": 0.0, "method": LATENCY_METHOD, "stderr_s": None, "estimate_s": None},
+                                 "latency": {"latency_s": 0.0, "method": LATENCY_METHOD, "stderr_s": None,
+                                             "estimate_s": None},
                                  "frame_tolerance_ns": 0}},
             "counts": {"grid_ticks": n, "steps": n, "runs": 1, "dropped_steps": 0},
             "runs": runs,
             "rlds": ep.extras,
         })
-        replace_dir(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    return tmp
 
 
 def _label_rows(ep: EpisodeArrays, period_ns: int, source: dict[str, Any], row: int, annotator: str,
@@ -335,10 +181,20 @@ def _dataset_hash(ds_dir: Path) -> str:
     return fingerprint({"files": parts})
 
 
-@with_store_lock("out")  # one writer per store, as plain ingest
-def import_rlds(rlds_dir: str | Path, out: str | Path, pipeline: Pipeline, *, strict: bool = False,
-                progress: Callable[[int, int], None] | None = None) -> RldsImportReport:
-    """Import every episode of the RLDS dataset at `rlds_dir` into the store at `out`."""
+@dataclass(frozen=True)
+class _Source:
+    """The checked dataset: where it is, how it maps onto the store, what it holds."""
+
+    ds_dir: Path
+    builder: Any
+    layout: Layout
+    splits: list[str]
+    period_ns: int
+    total: int  # episodes in the splits, by dataset_info.json
+
+
+def _open_source(rlds_dir: str | Path, pipeline: Pipeline) -> _Source:
+    """Open the dataset and check its features, rate and splits against the pipeline, before any work."""
     cfg = pipeline.rlds_import
     ds_dir = rlds.find_dataset(rlds_dir).resolve()
     builder = rlds.open_builder(ds_dir)
@@ -346,64 +202,149 @@ def import_rlds(rlds_dir: str | Path, out: str | Path, pipeline: Pipeline, *, st
     rate = pipeline.sync.control_rate_hz
     declared = (builder.info.metadata or {}).get("control_rate_hz")
     if declared is not None and float(declared) != float(rate):
-        raise LtdataError(f"{ds_dir}: the dataset says control_rate_hz={declared} but the pipeline says {rate:g} Hz; "
-                          "use a pipeline (or --control-rate) with the dataset's rate")
-    splits = cfg.splits or sorted(builder.info.splits)
+        raise InputError(f"{ds_dir}: the dataset says control_rate_hz={declared} but the pipeline says {rate:g} Hz; "
+                         "use a pipeline (or --control-rate) with the dataset's rate")
+    have = set(builder.info.splits)
+    # "val" and "validation" name the same split (ltdata wrote "validation" before it followed Open-X's "val")
+    splits = [s if s in have or SPLIT_ALIASES.get(s) not in have else SPLIT_ALIASES[s]
+              for s in cfg.splits] or sorted(have)
     unknown = sorted(set(splits) - set(builder.info.splits))
     if unknown:
-        raise LtdataError(f"{ds_dir}: no split(s) {unknown}; the dataset has {sorted(builder.info.splits)}")
-    period_ns = round(NS_PER_S / rate)
-    store = Store.create(out, StoreInfo(control_rate_hz=rate, pipeline=pipeline.to_dict()))
-    ds_hash = _dataset_hash(ds_dir)
-    cfg_fp = {"rlds_import": pipeline.rlds_import.__dict__, "rate": rate, "labels": pipeline.labels.__dict__}
+        raise InputError(f"{ds_dir}: no split(s) {unknown}; the dataset has {sorted(builder.info.splits)}")
     total = sum(builder.info.splits[s].num_examples for s in splits)
+    return _Source(ds_dir, builder, layout, splits, round(NS_PER_S / rate), total)
 
-    records: dict[str, dict[str, Any]] = {}
-    labels: list[dict[str, Any]] = []
-    rejects: list[Reject] = []
-    read = resumed = unlabeled = 0
-    for split in splits:
-        for index, (top, steps) in enumerate(rlds.iter_episodes(builder, split, [layout.image])):
-            row = read
-            read += 1
-            where = f"{ds_dir} [{split}[{index}]]"
-            eid = _safe_id(top[layout.episode_id]) if layout.episode_id else f"{split}-{index:06d}"
-            source = {"dataset": str(ds_dir), "split": split, "index": index, "rlds_episode_id": eid}
-            try:
-                if eid in records:
-                    raise RejectError(STAGE, str(ds_dir), f"{split}[{index}]", Reason.DUPLICATE_EPISODE,
-                                      f"episode id {eid!r} already used by {records[eid]['where']}")
-                ep = episode_arrays(layout, cfg, top, steps, eid, where)
-            except RejectError as exc:
-                r = exc.reject
-                rejects.append(Reject(STAGE, str(ds_dir), f"{split}[{index}] {eid}" + (f" {r.record}" if r.record else ""),
-                                      r.reason, r.message))
-                if strict:
-                    raise StrictError(f"--strict: {rejects[-1]}") from None
-                if progress:
-                    progress(read, total)
-                continue
-            fp = fingerprint(cfg_fp, [ds_hash, split, str(index)])
-            aligned = _aligned(ep, cfg.camera, period_ns)
-            rec = _record(ep, aligned, cfg.camera, period_ns, source, fp)
-            meta_path = store.episode_dir(eid) / EPISODE_META
-            if meta_path.exists() and json.loads(meta_path.read_text()).get("fingerprint") == fp:
-                resumed += 1
-            else:
-                _write_episode(store, ep, aligned, cfg.camera, period_ns, source, fp, rec["runs"])
-            records[eid] = {**rec, "where": f"{split}[{index}]"}
-            pieces = _label_rows(ep, period_ns, source, row, cfg.annotator, pipeline.labels.nfkc, pipeline.labels.lowercase)
-            unlabeled += len(ep.images) - sum(p["n_steps"] for p in pieces)
-            labels.extend(pieces)
-            if progress:
-                progress(read, total)
-    if read != len(records) + len(rejects):  # every episode read is imported or rejected
-        raise LtdataError(f"{ds_dir}: read {read} episodes but imported {len(records)} and rejected {len(rejects)}")
-    if read != total:
-        raise LtdataError(f"{ds_dir}: dataset_info.json lists {total} episodes in {splits} but {read} were read")
-    n_segments = _merge(store, ds_dir, records, labels, rejects)
-    return RldsImportReport(store.root, ds_dir, read, len(records), len(rejects), resumed,
-                            sum(r["row"]["n_steps"] for r in records.values()), n_segments, unlabeled, rejects)
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One RLDS episode to import (what a worker needs)."""
+
+    store_root: Path
+    layout: Layout
+    cfg: RldsImportConfig
+    labels: LabelsConfig
+    top: dict[str, Any]
+    steps: dict[str, np.ndarray]
+    eid: str
+    source: dict[str, Any]  # dataset, split, index, rlds_episode_id
+    row: int  # the episode's position in the whole read (its labels' source_row)
+    period_ns: int
+    fingerprint: str
+
+    @property
+    def where(self) -> str:
+        return f"{self.source['dataset']} [{self.source['split']}[{self.source['index']}]]"
+
+
+@dataclass
+class EpisodeResult:
+    """A worker's answer: the reject, or the merge record, labels and the written (temp) directory."""
+
+    task: EpisodeTask
+    reject: Reject | None = None
+    record: dict[str, Any] = field(default_factory=dict)
+    labels: list[dict[str, Any]] = field(default_factory=list)
+    unlabeled: int = 0
+    written: Path | None = None  # None: resumed (the store already holds this episode as it is)
+
+
+def import_episode(task: EpisodeTask) -> EpisodeResult:
+    """Validate one episode and write its directory into a temp dir (a worker; the parent decides)."""
+    try:
+        ep = episode_arrays(task.layout, task.cfg, task.top, task.steps, task.eid, task.where)
+    except RejectError as exc:
+        return EpisodeResult(task, reject=exc.reject)
+    store = Store(task.store_root)
+    camera = task.cfg.camera
+    aligned = _aligned(ep, camera, task.period_ns)
+    rec = _record(ep, aligned, camera, task.period_ns, task.source, task.fingerprint)
+    meta_path = store.episode_files(task.eid).meta
+    written = None
+    if not (meta_path.exists() and json.loads(meta_path.read_text()).get("fingerprint") == task.fingerprint):
+        written = _write_episode(store, ep, aligned, camera, task.period_ns, task.source, task.fingerprint,
+                                 rec["runs"])
+    pieces = _label_rows(ep, task.period_ns, task.source, task.row, task.cfg.annotator, task.labels.nfkc,
+                         task.labels.lowercase)
+    return EpisodeResult(task, None, rec, pieces, len(ep.images) - sum(p["n_steps"] for p in pieces), written)
+
+
+def _tasks(src: _Source, store: Store, pipeline: Pipeline) -> Iterator[EpisodeTask]:
+    """Every episode of the splits, in file order, as it is read."""
+    cfg = pipeline.rlds_import
+    ds_hash = _dataset_hash(src.ds_dir)
+    rate = pipeline.sync.control_rate_hz
+    cfg_fp = {"rlds_import": cfg.__dict__, "rate": rate, "labels": pipeline.labels.__dict__, "version": IMPORT_VERSION}
+    row = 0
+    for split in src.splits:
+        for index, (top, steps) in enumerate(rlds.iter_episodes(src.builder, split, [src.layout.image])):
+            eid = _safe_id(top[src.layout.episode_id]) if src.layout.episode_id else f"{split}-{index:06d}"
+            source = {"dataset": str(src.ds_dir), "split": split, "index": index, "rlds_episode_id": eid}
+            yield EpisodeTask(store.root, src.layout, cfg, pipeline.labels, top, steps, eid, source, row,
+                              src.period_ns, fingerprint(cfg_fp, [ds_hash, split, str(index)]))
+            row += 1
+
+
+@dataclass
+class _Imported:
+    """The import so far, in read order: episode records by id, labels, rejects, counts."""
+
+    ds_dir: Path
+    records: dict[str, dict[str, Any]] = field(default_factory=dict)
+    labels: list[dict[str, Any]] = field(default_factory=list)
+    rejects: list[Reject] = field(default_factory=list)
+    read: int = 0
+    resumed: int = 0
+    unlabeled: int = 0
+
+    def take(self, res: EpisodeResult, store: Store, strict: bool) -> None:
+        """Keep an episode (its directory renamed into place), or reject it (a second use of an id too)."""
+        self.read += 1
+        t = res.task
+        at = f"{t.source['split']}[{t.source['index']}]"
+        why = res.reject
+        if t.eid in self.records:
+            why = Reject(STAGE, str(self.ds_dir), at, Reason.DUPLICATE_EPISODE.value,
+                         f"episode id {t.eid!r} already used by {self.records[t.eid]['where']}")
+        if why is not None:
+            if res.written is not None:
+                shutil.rmtree(res.written, ignore_errors=True)
+            record = f"{at} {t.eid}" + (f" {why.record}" if why.record else "")
+            self.rejects.append(Reject(STAGE, str(self.ds_dir), record, why.reason, why.message))
+            if strict:
+                raise StrictError(f"--strict: {self.rejects[-1]}") from None
+            return
+        if res.written is None:
+            self.resumed += 1
+        else:
+            replace_dir(res.written, store.episode_dir(t.eid))
+        self.records[t.eid] = {**res.record, "where": at}
+        self.unlabeled += res.unlabeled
+        self.labels.extend(res.labels)
+
+
+@with_store_lock("out")  # one writer per store, as plain ingest
+def import_rlds(rlds_dir: str | Path, out: str | Path, pipeline: Pipeline, *, executor: Executor | None = None,
+                strict: bool = False, progress: Progress | None = None) -> RldsImportReport:
+    """Import every episode of the RLDS dataset at `rlds_dir` into the store at `out`.
+
+    Phases: open and check the dataset, run one task per episode (the executor, in read order),
+    keep or reject each result, merge the store's tables, report."""
+    src = _open_source(rlds_dir, pipeline)
+    store = Store.create(out, StoreInfo(control_rate_hz=pipeline.sync.control_rate_hz, pipeline=pipeline.to_dict()))
+    done = _Imported(src.ds_dir)
+    for res in (executor or LocalExecutor(1)).map_ordered(import_episode, _tasks(src, store, pipeline)):
+        done.take(res, store, strict)
+        report(progress, "import", done=done.read, total=src.total)
+    if done.read != len(done.records) + len(done.rejects):  # every episode read is imported or rejected
+        raise LtdataError(f"{src.ds_dir}: read {done.read} episodes but imported {len(done.records)} and rejected "
+                          f"{len(done.rejects)}")
+    if done.read != src.total:
+        raise InputError(f"{src.ds_dir}: dataset_info.json lists {src.total} episodes in {src.splits} but {done.read} "
+                         "were read")
+    n_segments = _merge(store, src.ds_dir, done.records, done.labels, done.rejects)
+    steps = sum(r["row"]["n_steps"] for r in done.records.values())
+    return RldsImportReport(store.root, src.ds_dir, done.read, len(done.records), len(done.rejects), done.resumed,
+                            steps, n_segments, done.unlabeled, done.rejects)
 
 
 def _merge(store: Store, ds_dir: Path, records: dict[str, dict[str, Any]], labels: list[dict[str, Any]],
@@ -412,27 +353,30 @@ def _merge(store: Store, ds_dir: Path, records: dict[str, dict[str, Any]], label
     earlier imports of this dataset that are no longer in it (e.g. now rejected) go."""
     rows = {eid: rec["row"] for eid, rec in records.items()}
     runs = {eid: rec["runs"] for eid, rec in records.items()}
-    old_eps = store.root / EPISODES_FILE
+    old_eps = store.episodes_path
     if old_eps.exists():
-        old_runs = pq.read_table(store.root / RUNS_FILE).to_pylist() if (store.root / RUNS_FILE).exists() else []
+        old_runs = pq.read_table(store.runs_path).to_pylist() if store.runs_path.exists() else []
         for old in pq.read_table(old_eps).to_pylist():
             eid = old["episode_id"]
             if eid in rows:
                 continue
             if old["raw_dir"] == str(ds_dir):
                 shutil.rmtree(store.episode_dir(eid), ignore_errors=True)
-            elif (store.episode_dir(eid) / EPISODE_META).exists():
+            elif store.episode_files(eid).meta.exists():
                 rows[eid] = old
                 runs[eid] = [r for r in old_runs if r["episode_id"] == eid]
     order = sorted(rows)
-    atomic_write_parquet(store.root / EPISODES_FILE, pa.Table.from_pylist([rows[e] for e in order], schema=EPISODE_TABLE_SCHEMA))
-    atomic_write_parquet(store.root / RUNS_FILE, pa.Table.from_pylist([r for e in order for r in runs[e]], schema=RUN_TABLE_SCHEMA))
+    atomic_write_parquet(store.episodes_path,
+                         pa.Table.from_pylist([rows[e] for e in order], schema=EPISODE_TABLE_SCHEMA))
+    atomic_write_parquet(store.runs_path,
+                         pa.Table.from_pylist([r for e in order for r in runs[e]], schema=RUN_TABLE_SCHEMA))
     segments = merge_segments(pa.Table.from_pylist(labels, schema=LABEL_SCHEMA))
     old_seg = store.segments()
     if old_seg is not None:
-        keep = old_seg.filter(pc.is_in(old_seg.column("episode_id"), pa.array(sorted(set(rows) - set(records)), pa.string())))
+        others = pa.array(sorted(set(rows) - set(records)), pa.string())
+        keep = old_seg.filter(pc.is_in(old_seg.column("episode_id"), others))
         segments = pa.concat_tables([keep.cast(segments.schema), segments]).sort_by(
-            [("episode_id", "ascending"), ("run", "ascending"), ("first_step", "ascending"), ("last_step", "ascending")])
-    atomic_write_parquet(store.root / SEGMENTS_FILE, segments)
+            [(c, "ascending") for c in ("episode_id", "run", "first_step", "last_step")])
+    atomic_write_parquet(store.segments_path, segments)
     store.write_rejects(STAGE, rejects)
     return segments.num_rows

@@ -112,6 +112,79 @@ def _runs(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.cumsum(run_of), breaks
 
 
+@dataclass
+class _Picks:
+    """Per tick and camera: the frame chosen, its capture time and the offset tick - capture."""
+
+    frames: dict[str, np.ndarray]
+    captures: dict[str, np.ndarray]
+    offsets: dict[str, np.ndarray]
+    ok: np.ndarray  # every camera has a frame within the tolerance
+
+
+def _shared_ticks(streams: StreamTiming, period_ns: int, frame_tolerance_ns: int) -> np.ndarray:
+    """The grid over the time every stream covers (a camera counts until its last capture + tolerance)."""
+    t_r = streams.robot_ns
+    start = max([int(t_r[0])] + [int(c.capture_ns[0]) for c in streams.cameras])
+    end = min([int(t_r[-1])] + [int(c.capture_ns[-1]) + frame_tolerance_ns for c in streams.cameras])
+    return tick_grid(start, end, period_ns)
+
+
+def _pick_frames(cameras: list[CameraTiming], ticks: np.ndarray, rule: str, tolerance_ns: int) -> _Picks:
+    """Each camera's frame for every tick by `rule`; a tick is ok when every camera has one within the tolerance."""
+    frames, captures, offsets = {}, {}, {}
+    ok = np.ones(ticks.size, bool)
+    for cam in cameras:
+        idx = choose_frames(cam.capture_ns, ticks, rule)
+        have = idx >= 0
+        cap = np.where(have, cam.capture_ns[np.maximum(idx, 0)], 0)
+        off = ticks - cap
+        ok &= have & (np.abs(off) <= tolerance_ns)
+        frames[cam.name], captures[cam.name], offsets[cam.name] = idx, cap, off
+    return _Picks(frames, captures, offsets, ok)
+
+
+def _why_dropped(k: int, picks: _Picks, robot_ok: np.ndarray, t_r: np.ndarray, j: np.ndarray, ticks: np.ndarray,
+                 tolerance_ns: int) -> Dropped:
+    """Why step k is not a step: a camera without a frame near t[k], else a robot-log gap around t[k] or t[k+1]."""
+    if not picks.ok[k]:
+        bad = [c for c, f in picks.frames.items() if not (f[k] >= 0 and abs(picks.offsets[c][k]) <= tolerance_ns)]
+        detail = ", ".join(
+            f"{c}: no frame within {tolerance_ns / 1e6:.1f} ms"
+            + (f" (nearest {picks.offsets[c][k] / 1e6:.1f} ms)" if picks.frames[c][k] >= 0 else "")
+            for c in bad
+        )
+        return Dropped(k, int(ticks[k]), Reason.FRAME_GAP, detail)
+    kk = k if not robot_ok[k] else k + 1
+    gap = (t_r[j[kk] + 1] - t_r[j[kk]]) / 1e6
+    at = (ticks[kk] - t_r[0]) / 1e9
+    return Dropped(k, int(ticks[k]), Reason.ROBOT_GAP, f"robot log gap of {gap:.1f} ms around t={at:.3f} s")
+
+
+def _keep_runs(valid: np.ndarray, ticks: np.ndarray, min_run_steps: int,
+               dropped: list[Dropped]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(valid ticks, run of each, step within its run), runs shorter than `min_run_steps` moved to `dropped`."""
+    run_of, breaks = _runs(valid)
+    if min_run_steps > 1 and valid.size:
+        short = np.bincount(run_of)[run_of] < min_run_steps
+        for k in valid[short]:
+            dropped.append(Dropped(int(k), int(ticks[k]), Reason.TOO_SHORT, f"run shorter than {min_run_steps} steps"))
+        valid = valid[~short]
+        run_of, breaks = _runs(valid)
+    starts = np.concatenate([[0], breaks]) if valid.size else np.zeros(0, np.int64)
+    step_in_run = np.arange(valid.size) - np.repeat(starts, np.diff(np.concatenate([starts, [valid.size]])))
+    return valid, run_of, step_in_run
+
+
+def _empty(streams: StreamTiming, n_ticks: int) -> Aligned:
+    """No step: fewer than two ticks in the time every stream covers."""
+    none = np.zeros(0, np.int64)
+    cams = {c.name: none for c in streams.cameras}
+    return Aligned(none, none, none.astype(np.int32), none.astype(np.int32), np.zeros((0, 2)), np.zeros((0, 2)),
+                   np.zeros((0, 2)), {k: np.zeros(0) for k in streams.extra}, dict(cams), dict(cams), dict(cams),
+                   int(n_ticks))
+
+
 def align(
     streams: StreamTiming,
     period_ns: int,
@@ -121,67 +194,22 @@ def align(
     robot_gap_ns: int,
     min_run_steps: int = 1,
 ) -> Aligned:
+    """The steps of one episode: grid, frames, robot-log gaps, runs, then state and actions of the valid ticks."""
+    ticks = _shared_ticks(streams, period_ns, frame_tolerance_ns)
+    if ticks.size < 2:
+        return _empty(streams, ticks.size)
     t_r = streams.robot_ns
-    start = max([int(t_r[0])] + [int(c.capture_ns[0]) for c in streams.cameras])
-    end = min([int(t_r[-1])] + [int(c.capture_ns[-1]) + frame_tolerance_ns for c in streams.cameras])
-    end = min(end, int(t_r[-1]))
-    ticks = tick_grid(start, end, period_ns)
-    n_ticks = ticks.size
-    empty = np.zeros(0, np.int64)
-    if n_ticks < 2:
-        return Aligned(empty, empty, empty.astype(np.int32), empty.astype(np.int32), np.zeros((0, 2)), np.zeros((0, 2)),
-                       np.zeros((0, 2)),
-                       {k: np.zeros(0) for k in streams.extra}, {c.name: empty for c in streams.cameras},
-                       {c.name: empty for c in streams.cameras}, {c.name: empty for c in streams.cameras}, int(n_ticks))
-
     j, _ = _bracket(t_r, ticks)
     robot_ok = (t_r[j + 1] - t_r[j]) <= robot_gap_ns
-    frame_ok = np.ones(n_ticks, bool)
-    frames, captures, offsets = {}, {}, {}
-    for cam in streams.cameras:
-        idx = choose_frames(cam.capture_ns, ticks, frame_choice)
-        have = idx >= 0
-        cap = np.where(have, cam.capture_ns[np.maximum(idx, 0)], 0)
-        off = ticks - cap
-        ok = have & (np.abs(off) <= frame_tolerance_ns)
-        frame_ok &= ok
-        frames[cam.name], captures[cam.name], offsets[cam.name] = idx, cap, off
-
+    picks = _pick_frames(streams.cameras, ticks, frame_choice, frame_tolerance_ns)
     # Step k needs its frame(s) and robot state at t[k], and the commanded target at t[k+1].
-    step_ok = frame_ok[:-1] & robot_ok[:-1] & robot_ok[1:]
-    dropped: list[Dropped] = []
-    for k in np.flatnonzero(~step_ok):
-        if not frame_ok[k]:
-            bad = [c.name for c in streams.cameras
-                   if not (frames[c.name][k] >= 0 and abs(offsets[c.name][k]) <= frame_tolerance_ns)]
-            detail = ", ".join(
-                f"{c}: no frame within {frame_tolerance_ns / 1e6:.1f} ms"
-                + (f" (nearest {offsets[c][k] / 1e6:.1f} ms)" if frames[c][k] >= 0 else "")
-                for c in bad
-            )
-            dropped.append(Dropped(int(k), int(ticks[k]), Reason.FRAME_GAP, detail))
-        else:
-            kk = k if not robot_ok[k] else k + 1
-            gap = (t_r[j[kk] + 1] - t_r[j[kk]]) / 1e6
-            at = (ticks[kk] - t_r[0]) / 1e9
-            detail = f"robot log gap of {gap:.1f} ms around t={at:.3f} s"
-            dropped.append(Dropped(int(k), int(ticks[k]), Reason.ROBOT_GAP, detail))
-
-    valid = np.flatnonzero(step_ok)
-    run_of, breaks = _runs(valid)
-    if min_run_steps > 1 and valid.size:
-        short = np.bincount(run_of)[run_of] < min_run_steps
-        for k in valid[short]:
-            dropped.append(Dropped(int(k), int(ticks[k]), Reason.TOO_SHORT, f"run shorter than {min_run_steps} steps"))
-        valid = valid[~short]
-        run_of, breaks = _runs(valid)
+    step_ok = picks.ok[:-1] & robot_ok[:-1] & robot_ok[1:]
+    dropped = [_why_dropped(int(k), picks, robot_ok, t_r, j, ticks, frame_tolerance_ns)
+               for k in np.flatnonzero(~step_ok)]
+    valid, run_of, step_in_run = _keep_runs(np.flatnonzero(step_ok), ticks, min_run_steps, dropped)
     dropped.sort(key=lambda d: d.tick)
 
-    starts = np.concatenate([[0], breaks]) if valid.size else np.zeros(0, np.int64)
-    step_in_run = np.arange(valid.size) - np.repeat(starts, np.diff(np.concatenate([starts, [valid.size]])))
-
     t_valid = ticks[valid]
-    t_next = ticks[valid + 1]
     target_now = hold(t_r, streams.target, t_valid)
     return Aligned(
         tick=valid.astype(np.int64),
@@ -190,11 +218,11 @@ def align(
         step=step_in_run.astype(np.int32),
         effector=interpolate(t_r, streams.effector, t_valid),
         target=target_now,
-        action=hold(t_r, streams.target, t_next) - target_now,
+        action=hold(t_r, streams.target, ticks[valid + 1]) - target_now,
         extra={k: interpolate(t_r, v, t_valid) for k, v in streams.extra.items()},
-        frame_index={k: v[valid] for k, v in frames.items()},
-        capture_ns={k: v[valid] for k, v in captures.items()},
-        offset_ns={k: v[valid] for k, v in offsets.items()},
-        grid_ticks=int(n_ticks),
+        frame_index={k: v[valid] for k, v in picks.frames.items()},
+        capture_ns={k: v[valid] for k, v in picks.captures.items()},
+        offset_ns={k: v[valid] for k, v in picks.offsets.items()},
+        grid_ticks=int(ticks.size),
         dropped=dropped,
     )

@@ -18,6 +18,7 @@ import time
 from typing import Any
 
 from ..errors import OutputError, UsageError
+from ..extras import require_extra
 from .security import GuardMiddleware, WebGuard
 
 LOOPBACK = "127.0.0.1"
@@ -85,11 +86,7 @@ class LocalServer:
         return self.guard.url()
 
     def start(self, app: Any) -> None:
-        try:
-            import uvicorn
-        except ImportError:
-            raise UsageError("the web console needs uvicorn and starlette: pip install 'ltdata[robot]' "
-                             "(annotate/view: 'ltdata[web]')") from None
+        uvicorn = require_extra("uvicorn", "web", "the local web server (robot console, annotate, view)")
         protocol = _head_deadline_protocol(self.guard.request_timeout_s)
         config = uvicorn.Config(GuardMiddleware(app, self.guard), http=protocol, loop="asyncio", lifespan="off",
                                 ws="none",

@@ -1,15 +1,18 @@
-"""Where per-episode work runs. Stages hand pure functions of (inputs, config) to an executor and
-merge the results themselves, so a distributed engine (e.g. Ray) can plug in behind this interface.
+"""The local executor: this machine's worker processes.
 
-`LocalExecutor` runs one worker in-process and more in spawned worker processes of its own. Those
-workers die with their parent (`die_with_parent`, also usable as any pool's initializer), and a
-task that runs past its time limit, or whose worker dies, is stopped and reported through the
-stage's `on_failure` while the other tasks go on.
+`LocalExecutor` runs one worker in-process and more in worker processes of its own (spawned, or
+forked where a stage asks for it: `start_method`). Those workers die with their parent
+(`die_with_parent`), and a task that runs past its time limit, or whose worker dies, is stopped
+and reported through the stage's `on_failure` while the other tasks go on. `map_unordered` yields
+results as they finish; `map_ordered` yields them in input order and takes items lazily, at most
+`lookahead` beyond the oldest result not yet yielded (bounded memory for big items and results).
+This is the only process pool in ltdata: every stage's parallel work goes through an `Executor`.
 """
 
 from __future__ import annotations
 
 import ctypes
+import itertools
 import multiprocessing
 import os
 import pickle
@@ -18,35 +21,18 @@ import sys
 import threading
 import time
 import traceback
-from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from multiprocessing.connection import Connection, wait
-from typing import Any, Callable, Iterable, Iterator, Protocol
+from pathlib import Path
+from typing import Any
 
-from .errors import EXIT_FAILURE, LtdataError
+from ..errors import LtdataError
+from .base import STARTUP_GRACE_S, OnFailure, failed
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 PARENT_POLL_S = 0.5  # the fallback watch's period
-STARTUP_GRACE_S = 120.0  # a fresh worker's import time, on top of the task's own limit
 SHUTDOWN_WAIT_S = 5.0
-
-OnFailure = Callable[[Any, str], Any]
-
-
-class WorkerLost(LtdataError):
-    """A task ran past its time limit or lost its worker, and the stage gave no `on_failure`."""
-
-    exit_code = EXIT_FAILURE
-
-
-class Executor(Protocol):
-    def map_unordered(self, fn: Callable[..., Any], items: Iterable[Any], *, timeout_s: float = 0.0,
-                      on_failure: OnFailure | None = None) -> Iterator[Any]:
-        """Yield fn(item) for every item, in completion order.
-
-        With `timeout_s` > 0 an item still running after that many seconds is stopped; it, and an
-        item whose worker died, yields ``on_failure(item, why)`` instead (or raises WorkerLost).
-        """
 
 
 def die_with_parent(parent_pid: int | None = None) -> None:
@@ -54,7 +40,7 @@ def die_with_parent(parent_pid: int | None = None) -> None:
 
     Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``; everywhere: a daemon thread that exits when the
     parent pid changes (the fallback, which also catches a parent that died before prctl ran).
-    For a pool: ``ProcessPoolExecutor(..., initializer=die_with_parent, initargs=(os.getpid(),))``.
+    Every worker of `LocalExecutor` runs it first.
     """
     parent = os.getppid() if parent_pid is None else parent_pid
     if sys.platform.startswith("linux"):
@@ -74,30 +60,54 @@ def _watch_parent(parent: int) -> None:
             os._exit(1)
 
 
-class LocalExecutor:
-    """In-process for one worker, spawned worker processes for more."""
+def fork_if_available() -> str:
+    """"fork" where the OS has it (Linux), else "spawn": for workers that should inherit what the
+    parent already built instead of importing and building it again."""
+    return "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
 
-    def __init__(self, workers: int = 1):
+
+class LocalExecutor:
+    """In-process for one worker, worker processes for more (`start_method`: "spawn", or "fork" where
+    the OS has it, for workers that should inherit what the parent already built)."""
+
+    def __init__(self, workers: int = 1, start_method: str = "spawn"):
         self.workers = max(1, int(workers))
+        if start_method not in multiprocessing.get_all_start_methods():
+            raise LtdataError(f"start method {start_method!r} is not available here; "
+                              f"choose one of {multiprocessing.get_all_start_methods()}")
+        self.start_method = start_method
 
     def map_unordered(self, fn: Callable[..., Any], items: Iterable[Any], *, timeout_s: float = 0.0,
                       on_failure: OnFailure | None = None) -> Iterator[Any]:
-        items = list(items)
-        if self.workers == 1 or len(items) <= 1:
-            yield from _map_inline(fn, items, timeout_s, on_failure)
-        else:
-            yield from _map_workers(fn, items, min(self.workers, len(items)), timeout_s, on_failure)
+        yield from self._map(fn, items, timeout_s, on_failure, ordered=False, lookahead=0)
+
+    def map_ordered(self, fn: Callable[..., Any], items: Iterable[Any], *, timeout_s: float = 0.0,
+                    on_failure: OnFailure | None = None, lookahead: int = 0) -> Iterator[Any]:
+        yield from self._map(fn, items, timeout_s, on_failure, ordered=True, lookahead=lookahead or 2 * self.workers)
+
+    def check_paths(self, readable: Iterable[Path] = (), writable: Iterable[Path] = ()) -> None:
+        """Nothing to check: the workers run on this machine, where the stage already opened its paths."""
+
+    def _map(self, fn: Callable[..., Any], items: Iterable[Any], timeout_s: float, on_failure: OnFailure | None,
+             ordered: bool, lookahead: int) -> Iterator[Any]:
+        items = iter(items)
+        head = list(itertools.islice(items, 2))  # a single item runs in-process: no worker start
+        if self.workers == 1 or len(head) <= 1:
+            yield from _map_inline(fn, itertools.chain(head, items), timeout_s, on_failure)
+            return
+        pool = _Pool(multiprocessing.get_context(self.start_method), fn, self.workers, timeout_s, on_failure)
+        yield from pool.run(itertools.chain(head, items), ordered, lookahead)
 
 
 # ---------------------------------------------------------------------------- in-process
 
 
-class _Deadline(BaseException):
+class Deadline(BaseException):
     """Raised by the alarm inside an in-process task (a BaseException: `except Exception` cannot swallow it)."""
 
 
 @contextmanager
-def _alarm(seconds: float) -> Iterator[None]:
+def time_limit(seconds: float) -> Iterator[None]:
     """Interrupt the block after `seconds` (SIGALRM: Python code, and C calls once they return).
 
     No limit where no alarm can be set (not the main thread, no SIGALRM). An alarm someone else set
@@ -110,7 +120,7 @@ def _alarm(seconds: float) -> Iterator[None]:
         return
 
     def fire(signum: int, frame: Any) -> None:
-        raise _Deadline()
+        raise Deadline()
 
     start = time.monotonic()
     previous = signal.signal(signal.SIGALRM, fire)
@@ -124,20 +134,14 @@ def _alarm(seconds: float) -> Iterator[None]:
             signal.setitimer(signal.ITIMER_REAL, max(1e-3, theirs - (time.monotonic() - start)))
 
 
-def _failed(on_failure: OnFailure | None, item: Any, why: str) -> Any:
-    if on_failure is None:
-        raise WorkerLost(f"a task {why}")
-    return on_failure(item, why)
-
-
-def _map_inline(fn: Callable[..., Any], items: list[Any], timeout_s: float,
+def _map_inline(fn: Callable[..., Any], items: Iterable[Any], timeout_s: float,
                 on_failure: OnFailure | None) -> Iterator[Any]:
     for item in items:
         try:
-            with _alarm(timeout_s):
+            with time_limit(timeout_s):
                 result = fn(item)
-        except _Deadline:
-            result = _failed(on_failure, item, f"ran past its limit of {timeout_s:g} s and was stopped")
+        except Deadline:
+            result = failed(on_failure, item, f"ran past its limit of {timeout_s:g} s and was stopped")
         yield result
 
 
@@ -187,12 +191,12 @@ class _Worker:
         self.proc = ctx.Process(target=_worker_main, args=(child, os.getpid()), daemon=True, name="ltdata-worker")
         self.proc.start()
         child.close()
-        self.item: Any = None
+        self.index, self.item = -1, None  # the task it holds: its position in the input, the item
         self.busy = False
         self.deadline = float("inf")  # monotonic
 
-    def give(self, fn: Callable[..., Any], item: Any, timeout_s: float) -> None:
-        self.item, self.busy = item, True
+    def give(self, fn: Callable[..., Any], index: int, item: Any, timeout_s: float) -> None:
+        self.index, self.item, self.busy = index, item, True
         self.deadline = time.monotonic() + timeout_s + STARTUP_GRACE_S if timeout_s > 0 else float("inf")
         try:
             self.conn.send((fn, item))
@@ -237,42 +241,77 @@ class _Worker:
         self.conn.close()
 
 
-def _map_workers(fn: Callable[..., Any], items: list[Any], n: int, timeout_s: float,
-                 on_failure: OnFailure | None) -> Iterator[Any]:
-    ctx = multiprocessing.get_context("spawn")
-    queue = deque(items)
-    workers = [_Worker(ctx) for _ in range(n)]
-    graceful = True
-    try:
-        for w in workers:
-            w.give(fn, queue.popleft(), timeout_s)
-        while any(w.busy for w in workers):
-            busy = [w for w in workers if w.busy]
-            waits = [t for t in (w.wait_s() for w in busy) if t is not None]
-            wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], min(waits) if waits else None)
-            done = []
-            for i, w in enumerate(workers):
-                outcome = w.poll(timeout_s) if w.busy else None
-                if outcome is None:
+class _Pool:
+    """Worker processes, started as items need them, each holding one task at a time."""
+
+    def __init__(self, ctx: Any, fn: Callable[..., Any], n: int, timeout_s: float, on_failure: OnFailure | None):
+        self.ctx, self.fn, self.n, self.timeout_s, self.on_failure = ctx, fn, n, timeout_s, on_failure
+        self.workers: list[_Worker] = []
+
+    def run(self, items: Iterator[Any], ordered: bool, lookahead: int) -> Iterator[Any]:
+        """Results in completion order, or (`ordered`) in input order with at most `lookahead` items
+        handed out beyond the oldest result not yet yielded."""
+        numbered = enumerate(items)
+        done: dict[int, Any] = {}
+        taken = emitted = 0
+        exhausted = False
+        graceful = True
+        try:
+            while True:
+                while not exhausted and (not ordered or taken < emitted + lookahead) and self._free_slot():
+                    nxt = next(numbered, None)
+                    if nxt is None:
+                        exhausted = True
+                        break
+                    self._idle().give(self.fn, *nxt, self.timeout_s)
+                    taken += 1
+                if not any(w.busy for w in self.workers):
+                    return
+                finished = self._collect()
+                if not ordered:
+                    yield from (value for _, value in finished)
                     continue
-                kind, value = outcome
-                w.busy = False
-                if kind == "error":
-                    raise value
-                if kind == "failed":
-                    w.stop(kill=True)
-                    if queue:
-                        workers[i] = _Worker(ctx)
-                    value = _failed(on_failure, w.item, value)
-                done.append(value)
-                if queue:
-                    workers[i].give(fn, queue.popleft(), timeout_s)
-            yield from done
-    except (KeyboardInterrupt, SystemExit):
-        graceful = False
-        raise
-    finally:
-        _shutdown(workers, timeout_s, graceful)
+                done.update(finished)
+                while emitted in done:
+                    yield done.pop(emitted)
+                    emitted += 1
+        except (KeyboardInterrupt, SystemExit):
+            graceful = False
+            raise
+        finally:
+            _shutdown(self.workers, self.timeout_s, graceful)
+
+    def _free_slot(self) -> bool:
+        return len(self.workers) < self.n or any(not w.busy for w in self.workers)
+
+    def _idle(self) -> _Worker:
+        """A worker without a task; a new one while fewer than n run (call only when `_free_slot`)."""
+        for w in self.workers:
+            if not w.busy:
+                return w
+        self.workers.append(_Worker(self.ctx))
+        return self.workers[-1]
+
+    def _collect(self) -> list[tuple[int, Any]]:
+        """Wait for at least one busy worker to finish (or fail); its (index, result)."""
+        busy = [w for w in self.workers if w.busy]
+        waits = [t for t in (w.wait_s() for w in busy) if t is not None]
+        wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], min(waits) if waits else None)
+        out = []
+        for w in list(self.workers):
+            outcome = w.poll(self.timeout_s) if w.busy else None
+            if outcome is None:
+                continue
+            kind, value = outcome
+            w.busy = False
+            if kind == "error":
+                raise value
+            if kind == "failed":  # stopped for good; `_idle` starts a fresh worker if more items come
+                w.stop(kill=True)
+                self.workers.remove(w)
+                value = failed(self.on_failure, w.item, value)
+            out.append((w.index, value))
+        return out
 
 
 def _shutdown(workers: list[_Worker], timeout_s: float, graceful: bool) -> None:

@@ -1,0 +1,154 @@
+"""Memorisation check: can LAVA, trained on a handful of oracle demonstrations from the pipeline,
+redo them in the simulator? (a script, not a CI test)
+
+collect --sim --policy oracle (block2block, BLOCK_4, the evaluator's seeds) -> ingest -> relabel-join
+-> publish LeRobot -> train LAVA (reduced image size and widths, no augmentation, until the training
+loss is small or the step budget is spent) -> `ltdata eval` of the checkpoint on the very seeds
+(so the same boards and instructions) at the dataset's control rate, beside the oracle and random.
+The trainer holds the last episode out as its validation split; it is evaluated too, apart.
+Target: >= 75 % success from the training seeds within the 10-minute budget.
+
+    python benchmarks/memorise.py [--quick] [--episodes 6] [--steps 800] [--image-size 64x36] [--channels 8,16,32,64]
+                                  [--d-model 64] [--workdir bench_out/memorise]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import print_table  # noqa: E402
+
+TARGET = 0.75
+SEED = 0
+
+
+def build_dataset(workdir: Path, episodes: int, workers: int) -> Path:
+    """Oracle block2block demonstrations through the whole chain, every episode in the train split."""
+    from ltdata.executor import LocalExecutor
+    from ltdata.sim.collect import CollectConfig
+    from ltdata.sim.demonstrations import oracle_dataset
+    from ltdata.sim.oracle_collect import OracleCollectConfig
+
+    cfg = OracleCollectConfig(("block2block",), episodes, recorder=CollectConfig(block_set="BLOCK_4", seed=SEED))
+    return oracle_dataset(workdir, cfg, executor=LocalExecutor(workers), overrides={"publish.validation_share": 0.0})
+
+
+def train_config(args: argparse.Namespace, cache: Path):
+    """A small LAVA (the paper's structure, narrower) and a loader fit for a few hundred samples."""
+    from ltdata.policy.train import TrainConfig
+
+    cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=max(args.steps // 4, 1),
+                      checkpoint_every=args.steps, log_every=25, tensorboard=False, stop_loss=args.stop_loss,
+                      time_budget_s=args.train_minutes * 60)
+    m = cfg.model
+    m.image_width, m.image_height = (int(v) for v in args.image_size.lower().split("x"))
+    m.conv_channels = [int(c) for c in args.channels.split(",")]
+    m.token_levels = [int(v) for v in args.token_levels.split(",")]
+    m.d_model = m.ffn_dim = args.d_model
+    m.fusion_layers = 2
+    m.head_width, m.head_bottleneck = 4 * args.d_model, args.d_model
+    m.dropout = 0.0  # memorising: nothing to regularise
+    cfg.loader.augment = False
+    cfg.loader.num_workers = 0  # epochs of a few batches: a worker process per epoch would cost more than the work
+    cfg.loader.shuffle_buffer = 256
+    cfg.loader.cache_dir = str(cache)  # decode each episode once
+    return cfg
+
+
+def eval_indices(dataset: Path) -> tuple[list[int], list[int]]:
+    """Evaluator episode indices of the trainer's train and validation episodes (from the sidecar's scene)."""
+    from ltdata.formats import lerobot as lr
+    from ltdata.policy.loader import LeRobotDatasetInfo
+
+    side = lr.read_sidecar(dataset).to_pylist()
+    index = [json.loads(r["source_sim"])["index"] for r in side]
+    train, val = LeRobotDatasetInfo(dataset, "").split(0.05)
+    return sorted(index[e.index] for e in train), sorted(index[e.index] for e in val)
+
+
+def main() -> None:
+    from ltdata.policy.train import train
+    from ltdata.sim.evaluate import EvalConfig, evaluate
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="3 episodes, 40 steps at 64x36: proves the chain runs")
+    ap.add_argument("--episodes", type=int, default=6, help="oracle episodes (the last is the validation split)")
+    ap.add_argument("--steps", type=int, default=800)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--image-size", default="64x36", help="WIDTHxHEIGHT")
+    ap.add_argument("--channels", default="8,16,32,64", help="conv pyramid widths (the paper: 32,64,128,256)")
+    ap.add_argument("--d-model", type=int, default=64, help="token width (the paper: 128)")
+    ap.add_argument("--token-levels", default="2,3,4", help="pyramid levels made visual tokens (the paper: 2,3,4)")
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--stop-loss", type=float, default=0.02, help="stop once the logged training loss is below this")
+    ap.add_argument("--train-minutes", type=float, default=0.0, help="training wall-clock budget (0: none)")
+    ap.add_argument("--max-steps", type=int, default=100, help="evaluation step limit per episode")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workdir", type=Path, default=Path("bench_out/memorise"))
+    ap.add_argument("--checkpoint", type=Path, help="evaluate this checkpoint of an earlier run in --workdir only")
+    args = ap.parse_args()
+    if args.quick:
+        args.episodes, args.steps, args.image_size, args.max_steps = 3, 40, "64x36", 40
+    w = args.workdir
+    t0 = time.perf_counter()
+    t_data = t_train = 0.0
+    if args.checkpoint is None:
+        shutil.rmtree(w / "train", ignore_errors=True)  # the data stages resume when up to date
+        dataset = build_dataset(w, args.episodes, args.workers)
+        t_data = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        run = train(dataset, w / "train", train_config(args, w / "cache"), on_row=lambda r: print(
+            f"step {r['step']}/{args.steps} loss {r['train_loss']:.4f} {r.get('samples_per_s', 0):.0f} samples/s",
+            flush=True) if "train_loss" in r else None)
+        t_train = time.perf_counter() - t1
+        checkpoint = run.checkpoint
+    else:  # evaluate an earlier run of this workdir
+        dataset, checkpoint = w / "lerobot", args.checkpoint
+    meta = json.loads((checkpoint / "policy.json").read_text())
+    train_idx, val_idx = eval_indices(dataset)
+    assert train_idx == list(range(len(train_idx))), train_idx  # the held-out episode is the last seed
+    rows, success = [], {}
+    t2 = time.perf_counter()
+    for name, policy in (("random", "random"), ("oracle", "oracle"), ("lava", str(checkpoint))):
+        rep = evaluate(EvalConfig(policy=policy, families=("block2block",), episodes=args.episodes,
+                                  max_steps=args.max_steps, seed=SEED, block_set="BLOCK_4", workers=args.workers,
+                                  control_rate_hz=meta["control_rate_hz"]))
+        wins = [e.success for e in rep.episodes]
+        success[name] = (sum(wins[i] for i in train_idx) / len(train_idx), [wins[i] for i in val_idx])
+        rows.append((name, f"{success[name][0]:.0%} ({sum(wins[i] for i in train_idx)}/{len(train_idx)})",
+                     " ".join("yes" if v else "no" for v in success[name][1]) or "-"))
+    t_eval = time.perf_counter() - t2
+    metrics = [json.loads(x) for x in (w / "train" / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    losses = [r["train_loss"] for r in metrics if r.get("train_loss") is not None]
+    print_table(f"memorisation: {len(train_idx)} training seeds (+{len(val_idx)} held out), {meta['step']} steps at "
+                f"{args.image_size}, channels {args.channels}, d_model {args.d_model}, "
+                f"final train loss {losses[-1]:.4f}",
+                rows,
+                ("policy", "success on the training seeds", "held-out seed"))
+    total = time.perf_counter() - t0
+    use = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    cpu_min = sum(u.ru_utime + u.ru_stime for u in use) / 60  # what the work cost on a shared machine
+    print(f"time: data {t_data:.0f} s, training {t_train:.0f} s, evaluation {t_eval:.0f} s, total {total:.0f} s "
+          f"wall, {cpu_min:.1f} CPU minutes")
+    print(json.dumps({"bench": "memorise", "episodes": args.episodes, "steps": meta["step"],
+                      "image_size": args.image_size,
+                      "d_model": args.d_model, "token_levels": args.token_levels,
+                      "channels": args.channels, "first_train_loss": round(losses[0], 4),
+                      "final_train_loss": round(losses[-1], 4), "lava_train_success": round(success["lava"][0], 3),
+                      "oracle_train_success": round(success["oracle"][0], 3),
+                      "random_train_success": round(success["random"][0], 3),
+                      "lava_heldout_success": success["lava"][1], "minutes": round(total / 60, 2),
+                      "cpu_minutes": round(cpu_min, 2),
+                      "target": f"lava success on the training seeds >= {TARGET:.0%} within 10 CPU minutes",
+                      "met": bool(success["lava"][0] >= TARGET and cpu_min <= 10)}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""Ray executor overhead and scaling, and the per-core rates the sizing table in docs/scale.md uses.
+
+One corpus, side by side in one run (each stage timed with its executor already started and warm):
+  ingest --camera-latency auto   (decode-heavy: every frame of every video is decoded once)
+  publish --format lerobot        (encode-heavy: every published frame is encoded once)
+through the local executor with 1 and 2 workers and Ray with 2 and 1 CPUs. Targets: Ray with 2
+CPUs within 1.25x of local with 2 workers (the overhead budget on this 2-core machine) and Ray
+2 CPUs >= 1.7x faster than Ray 1 CPU (scaling). From the one-worker runs: video seconds per core
+second of each stage, and the parent's own CPU seconds per video second (its serial share), which
+give the core-hours and wall-time rows for the paper's 2.7k collect hours.
+
+    python benchmarks/scale.py [--quick] [--workdir bench_out/scale]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT / "benchmarks"), str(ROOT)]
+from _common import print_table  # noqa: E402
+
+from ltdata.config import apply_overrides, load_pipeline  # noqa: E402
+from ltdata.executor import LocalExecutor  # noqa: E402
+from ltdata.sources.synthetic import generate_corpus  # noqa: E402
+from ltdata.stages.ingest import ingest  # noqa: E402
+from ltdata.stages.publish import publish  # noqa: E402
+
+PAPER_COLLECT_HOURS = 2700  # Interactive Language: 2.7k collect hours (paper, section 4 / appendix)
+CORES = (64, 512)
+TARGETS = {"ray2_vs_local2": 1.25, "ray_scaling_2_vs_1": 1.7}
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def _warm(executor) -> None:
+    """Start the executor's workers (and their imports) before anything is timed."""
+    list(executor.map_unordered(_square, range(4)))
+
+
+def _run(fn: Callable[[], object]) -> tuple[float, float]:
+    """Wall seconds and the parent's own CPU seconds of one call."""
+    w, c = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - w, time.process_time() - c
+
+
+def stage_runs(raw: Path, work: Path, executor, tag: str) -> dict[str, tuple[float, float]]:
+    pipe = apply_overrides(load_pipeline("language_table_real"), {"camera.latency": "auto"})
+    pub = apply_overrides(pipe, {"publish.layout": "collect", "publish.validation_share": 0.0})
+    store, out = work / f"store_{tag}", work / f"lerobot_{tag}"
+    shutil.rmtree(store, ignore_errors=True), shutil.rmtree(out, ignore_errors=True)
+    return {"ingest": _run(lambda: ingest(raw, store, pipe, executor=executor, qa_plots=False)),
+            "publish": _run(lambda: publish(store, out, pub, executor=executor))}
+
+
+def ray_runs(raw: Path, work: Path, cpus: int) -> dict[str, tuple[float, float]]:
+    import ray
+
+    from ltdata.executor.ray import RayExecutor
+
+    ex = RayExecutor("local", num_cpus=cpus)
+    try:
+        _warm(ex)
+        return stage_runs(raw, work, ex, f"ray{cpus}")
+    finally:
+        ray.shutdown()
+
+
+def sizing(video_s: float, one: dict[str, tuple[float, float]], two: dict[str, tuple[float, float]]) -> list[tuple]:
+    """Core-hours per stage for the paper's corpus and wall hours on CORES, bounded below by the parent's
+    serial share (its CPU seconds per video second in the 2-worker run)."""
+    rows = []
+    total_s = PAPER_COLLECT_HOURS * 3600
+    for stage in ("ingest", "publish"):
+        per_core = video_s / one[stage][0]  # video seconds per core second
+        core_h = total_s / per_core / 3600
+        parent_h = total_s * two[stage][1] / video_s / 3600
+        walls = [max(core_h / n, parent_h) for n in CORES]
+        rows.append((stage, f"{per_core:.1f}", f"{core_h:,.0f}", f"{parent_h:,.1f}", *(f"{w:,.1f}" for w in walls)))
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="4 episodes of 10 s instead of 8 of 30 s")
+    ap.add_argument("--workdir", type=Path, default=Path("bench_out/scale"))
+    args = ap.parse_args()
+    n, dur = (4, 10.0) if args.quick else (8, 30.0)
+    raw = args.workdir / f"raw_{n}x{dur:g}s"
+    if not (raw / ".complete").exists():
+        shutil.rmtree(raw, ignore_errors=True)
+        generate_corpus(raw, n, seed=3, latency_range=(0.05, 0.15), duration_s=dur, width=640, height=360,
+                        bit_rate=1_000_000)
+        (raw / ".complete").touch()
+    video_s = n * dur
+
+    runs: dict[str, dict[str, tuple[float, float]]] = {}
+    for workers in (1, 2):
+        ex = LocalExecutor(workers)
+        _warm(ex)
+        runs[f"local{workers}"] = stage_runs(raw, args.workdir, ex, f"local{workers}")
+    for cpus in (2, 1):
+        runs[f"ray{cpus}"] = ray_runs(raw, args.workdir, cpus)
+
+    print_table(f"wall seconds, {n} episodes x {dur:g} s of 640x360 video (parent CPU s in brackets)",
+                [(name, *(f"{r[s][0]:.2f} ({r[s][1]:.2f})" for s in ("ingest", "publish")))
+                 for name, r in runs.items()],
+                ("executor", "ingest auto", "publish lerobot"))
+    wall = {name: sum(r[s][0] for s in r) for name, r in runs.items()}
+    figures = {"ray2_vs_local2": wall["ray2"] / wall["local2"], "ray_scaling_2_vs_1": wall["ray1"] / wall["ray2"],
+               "local_scaling_2_vs_1": wall["local1"] / wall["local2"]}
+    print_table("ratios (both stages together)", [(k, f"{v:.3f}", TARGETS.get(k, "-")) for k, v in figures.items()],
+                ("figure", "value", "target"))
+    print_table(f"sizing for {PAPER_COLLECT_HOURS:,} collect hours (from the 1-worker rates; wall >= parent's share)",
+                sizing(video_s, runs["local1"], runs["local2"]),
+                ("stage", "video s / core s", "core-hours", "parent hours", *(f"wall h, {c} cores" for c in CORES)))
+    met = figures["ray2_vs_local2"] <= TARGETS["ray2_vs_local2"] and \
+        figures["ray_scaling_2_vs_1"] >= TARGETS["ray_scaling_2_vs_1"]
+    print(json.dumps({"bench": "scale", "quick": args.quick, **{k: round(v, 3) for k, v in figures.items()},
+                      "wall_s": {k: round(v, 2) for k, v in wall.items()}, "target": TARGETS, "met": met}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,297 @@
+"""`ltdata collect --sim --policy oracle`: task-conditioned oracle demonstrations as raw episodes.
+
+Each episode is one evaluator episode (the same reset seed as `ltdata eval` episode i of the family,
+so the same board and instruction): reset, then the scripted oracle drives at the control rate
+until success or `max_steps`, and the recorder writes what play collection writes (robot log at
+~100 Hz, the 30 Hz camera with latency, jitter and drops, a native label file) plus the ground truth.
+
+Timing, chosen so that ingest's tick grid (anchored at whole multiples of the control period of
+the host clock, docs/sync.md) lands on the controller's ticks: the episode's clock starts half a
+period before a whole second; at each tick the controller reads the state (logged at the tick) and
+commands, as `env.step` does, and the command is logged 1 us after the tick. So step k of the
+dataset pairs the observation at tick k with the command issued at tick k, and nothing moves
+between the reset (the recorded scene) and the first command. After success the oracle lets go
+and the recorder runs `tail_s` longer; the label runs from the first frame to the first frame at
+least half a period after the success tick.
+
+The robot log also carries every block's xy (`block<i>_x`, `block<i>_y`, i in the scene's block
+order): what `ltdata replay` compares with. The manifest's `extra.sim` holds seed, scene (a
+`Layout`), task and outcome; publish carries it into the dataset's sidecar (`source_sim`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from ..errors import LtdataError
+from ..executor import Executor
+from ..files import atomic_write_bytes, atomic_write_json, fingerprint, remove_leftover_dirs
+from ..sources.raw import MANIFEST, RawEpisodeWriter
+from . import constants as C
+from .collect import (
+    CAMERA,
+    LABEL_COLUMNS,
+    LABELS_DIR,
+    RAW_DIR,
+    TRUTH_ARRAYS,
+    TRUTH_JSON,
+    CollectConfig,
+    _csv_bytes,
+    _rate_mask,
+    run_episodes,
+)
+from .env import EnvConfig, LanguageTableEnv
+from .evaluate import episode_seed
+from .oracle import next_target
+from .state import Layout
+from .tasks import check_families
+
+ORACLE_VERSION = 1
+ANNOTATOR = "sim-oracle"
+COMMAND_LOG_NS = 1000  # a command is logged this long after the tick whose state it answers
+
+
+@dataclass(frozen=True)
+class OracleCollectConfig:
+    """Which demonstrations (families x episodes, the evaluator's seeds) and how they are recorded
+    (`recorder`: camera, robot log, block set and seed; its play and label fields are unused)."""
+
+    families: tuple[str, ...] = ("block2block",)
+    episodes: int = 10  # per family
+    max_steps: int = C.DEFAULT_MAX_STEPS - 1
+    keep_failures: bool = False  # label failed episodes too (their label ends at the last frame)
+    control_rate_hz: float = C.DEFAULT_CONTROL_RATE_HZ
+    tail_s: float = 0.5  # recorded after the episode ends, the oracle holding still
+    recorder: CollectConfig = CollectConfig()
+
+    def validate(self) -> OracleCollectConfig:
+        check_families(self.families)
+        if self.episodes < 1 or self.max_steps < 1:
+            raise LtdataError("--episodes and --max-steps must be at least 1")
+        if self.control_rate_hz not in C.SUBSTEPS:
+            raise LtdataError(f"control rate {self.control_rate_hz:g} Hz unsupported; choose {sorted(C.SUBSTEPS)}")
+        if self.tail_s < 1.0 / self.control_rate_hz:
+            raise LtdataError(f"tail_s ({self.tail_s:g}) must be at least one control period")
+        self.recorder.validate()
+        return self
+
+    def plan(self) -> list[tuple[str, str, int]]:
+        """(episode id, family, index) of every episode."""
+        s = self.recorder.seed
+        return [(f"oracle-s{s}-{fam}-e{i:04d}", fam, i) for fam in self.families for i in range(self.episodes)]
+
+
+@dataclass(frozen=True)
+class OracleTask:
+    out: Path
+    config: OracleCollectConfig
+    episode_id: str
+    family: str
+    index: int
+    position: int  # in the plan (the episode's host clock)
+
+
+@dataclass
+class OracleEpisode:
+    episode_id: str
+    family: str
+    success: bool
+    steps: int  # oracle commands
+    labelled: bool
+    frames: int
+    sim_s: float
+    wall_s: float = 0.0
+    resumed: bool = False
+
+
+@dataclass
+class OracleReport:
+    out: Path
+    episodes: list[OracleEpisode] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        eps = self.episodes
+        fams: dict[str, dict[str, int]] = {}
+        for e in eps:
+            f = fams.setdefault(e.family, {"episodes": 0, "successes": 0})
+            f["episodes"] += 1
+            f["successes"] += e.success
+        return {"out": str(self.out), "episodes": len(eps), "resumed": sum(e.resumed for e in eps),
+                "successes": sum(e.success for e in eps), "labels": sum(e.labelled for e in eps),
+                "sim_minutes": round(sum(e.sim_s for e in eps) / 60, 3), "families": fams}
+
+
+def layout_to_dict(layout: Layout) -> dict[str, Any]:
+    return {"blocks": list(layout.blocks), "block_pose": np.asarray(layout.block_pose).tolist(),
+            "target_xy": np.asarray(layout.target_xy).tolist(), "joints": np.asarray(layout.joints).tolist(),
+            "effector_pose": None if layout.effector_pose is None else np.asarray(layout.effector_pose).tolist()}
+
+
+def layout_from_dict(d: dict[str, Any]) -> Layout:
+    eff = d.get("effector_pose")
+    return Layout(tuple(d["blocks"]), np.asarray(d["block_pose"], float), np.asarray(d["target_xy"], float),
+                  np.asarray(d["joints"], float), None if eff is None else np.asarray(eff, float))
+
+
+def block_columns(i: int) -> tuple[str, str]:
+    """Robot-log columns of the i-th block of the scene (published as `observation.block<i>_x`, ...)."""
+    return f"block{i}_x", f"block{i}_y"
+
+
+def _fingerprint(task: OracleTask) -> str:
+    cfg = task.config
+    return fingerprint({"oracle": asdict(cfg), "family": task.family, "index": task.index, "position": task.position,
+                        "version": ORACLE_VERSION})
+
+
+def _done(task: OracleTask, fp: str) -> OracleEpisode | None:
+    manifest = task.out / RAW_DIR / task.episode_id / MANIFEST
+    if not manifest.exists():
+        return None
+    extra = json.loads(manifest.read_text()).get("extra", {})
+    if extra.get("fingerprint") != fp:
+        return None
+    return OracleEpisode(**extra["result"], resumed=True)
+
+
+def record_oracle_episode(task: OracleTask) -> OracleEpisode:
+    """Reset with the evaluator's seed, let the oracle drive, record and label (resumed when unchanged)."""
+    cfg, rec = task.config, task.config.recorder
+    fp = _fingerprint(task)
+    done = _done(task, fp)
+    if done is not None:
+        return done
+    t_wall = time.perf_counter()
+    seed = episode_seed(rec.seed, task.family, task.index)
+    cam_rng = np.random.default_rng(np.random.SeedSequence([rec.seed, 1 << 16, task.position]))
+    env = LanguageTableEnv(EnvConfig(rec.block_set, cfg.control_rate_hz, None, "none", mode="parity"))
+    try:
+        env.reset(seed=seed, options={"family": task.family})
+        scene, bound, instruction = env.layout(), env.task, env.instruction
+        per_step = C.SUBSTEPS[cfg.control_rate_hz]
+        first_tick = per_step // 2
+        every_frame = int(round(1.0 / (rec.fps * C.TIME_STEP)))
+        # Tick j at substep first_tick + j * per_step sits on a whole multiple of the period of the host clock.
+        epoch = (rec.epoch_ns + task.position * 10**12 + int(cam_rng.integers(0, 1000)) * 10**9
+                 - int(round(first_tick * C.TIME_STEP * 1e9)))
+        tail = int(round(cfg.tail_s / C.TIME_STEP))
+        limit = first_tick + cfg.max_steps * per_step + tail + 1  # substeps at most
+        substep_ns = epoch + np.rint(np.arange(limit) * (C.TIME_STEP * 1e9)).astype(np.int64)
+        sample = _rate_mask(limit, rec.robot_hz)
+        sample[first_tick::per_step] = True  # the state each command answers
+        frame_sub = np.arange(0, limit, every_frame)
+        keep = cam_rng.random(frame_sub.size) >= rec.drop_rate
+        keep[0] = True
+        jitter = np.rint(cam_rng.normal(0.0, rec.jitter_s * 1e9, frame_sub.size)).astype(np.int64)
+        k = len(env.blocks)
+        block_xy, block_yaw = np.zeros((limit, k, 2)), np.zeros((limit, k))
+        effector, target = np.zeros((limit, 2)), np.zeros((limit, 2))
+        captured, receive, actions = [], [], []
+        success, end_tick, stop_at = False, -1, limit - 1
+        with RawEpisodeWriter(task.out / RAW_DIR, task.episode_id, robot_id=rec.robot_id, operator="scripted-oracle",
+                              prompts=[instruction], time_unit="ns") as writer:
+            cam = writer.add_camera(CAMERA, rec.width, rec.height, rec.fps, primary=True, crf=rec.crf)
+            last_receive = -1
+            s = 0
+            while True:
+                if s:
+                    env.substep()
+                state = env.state()
+                tick, rem = divmod(s - first_tick, per_step)
+                cols = {c: float(v) for i in range(k) for c, v in zip(block_columns(i), state.block_xy[i])}
+                cols.update({f"joint_{j + 1}": float(q) for j, q in enumerate(env.joint_positions())})
+                if sample[s]:  # ticks are samples too (whole multiples of 10 ms)
+                    writer.add_robot_sample(int(substep_ns[s]), state.effector_xy, state.target_xy, **cols)
+                if end_tick < 0 and s >= first_tick and rem == 0:
+                    if bound.success(state) or tick >= cfg.max_steps:
+                        success, end_tick = bool(bound.success(state)), tick
+                        stop_at = s + tail
+                    else:
+                        nxt = next_target(bound, state, cfg.control_rate_hz)
+                        action = np.clip(nxt - state.target_xy, -C.ACTION_LIMIT, C.ACTION_LIMIT)
+                        actions.append(action.tolist())
+                        env.command(action)
+                        state = env.state()
+                        writer.add_robot_sample(int(substep_ns[s]) + COMMAND_LOG_NS, state.effector_xy, state.target_xy,
+                                                **cols)
+                block_xy[s], block_yaw[s], effector[s], target[s] = (state.block_xy, state.block_yaw, state.effector_xy,
+                                                                     state.target_xy)
+                if s % every_frame == 0 and keep[s // every_frame]:
+                    rgb = env.render_rgb((rec.height, rec.width))
+                    r = max(int(substep_ns[s]) + int(round(rec.latency_s * 1e9)) + int(jitter[s // every_frame]),
+                            last_receive + 1)
+                    cam.add_frame(rgb, r)
+                    last_receive = r
+                    captured.append(s)
+                    receive.append(r)
+                if s >= stop_at:
+                    break
+                s += 1
+            n = s + 1
+            capture_substep = np.asarray(captured, np.int64)
+            success_substep = first_tick + end_tick * per_step
+            # The label ends on the first frame at least half a period after the tick that ended the episode,
+            # so ingest's full steps reach that tick whatever the latency estimate's error (< half a period).
+            end_frame = int(np.searchsorted(capture_substep, success_substep + per_step // 2, side="left"))
+            end_frame = min(end_frame, capture_substep.size - 1)
+            labelled = success or cfg.keep_failures
+            label_truth = [{
+                "label_id": f"{task.episode_id}-L000", "horizon": "episode", "conditions": [asdict(bound.condition)],
+                "start_frame": 0, "end_frame": end_frame, "start_substep": 0, "end_substep": int(success_substep),
+                "instruction": instruction, "clean_instruction": instruction, "noisy": False, "success": success,
+                "each_success": [success],
+            }] if labelled else []
+            sim = {
+                "generator": "ltdata.sim.oracle_collect", "seed": seed, "collection_seed": rec.seed,
+                "index": task.index,
+                "family": task.family, "condition": asdict(bound.condition), "avoid": list(bound.avoid),
+                "instruction": instruction, "block_set": rec.block_set, "mode": "parity",
+                "control_rate_hz": cfg.control_rate_hz, "scene": layout_to_dict(scene), "scene_ns": int(substep_ns[0]),
+                "first_command_ns": int(substep_ns[first_tick]) + COMMAND_LOG_NS,
+                "block_columns": [list(block_columns(i)) for i in range(k)],
+                "success": success, "end_ns": int(substep_ns[success_substep]), "steps": len(actions),
+            }
+            result = {"episode_id": task.episode_id, "family": task.family, "success": success, "steps": len(actions),
+                      "labelled": labelled, "frames": int(capture_substep.size), "sim_s": (n - 1) * C.TIME_STEP}
+            np.savez_compressed(writer.tmp_dir / TRUTH_ARRAYS, latency_s=rec.latency_s, substep_ns=substep_ns[:n],
+                                block_xy=block_xy[:n], block_yaw=block_yaw[:n], effector=effector[:n],
+                                target=target[:n],
+                                capture_substep=capture_substep, capture_ns=substep_ns[capture_substep],
+                                receive_ns=np.asarray(receive, np.int64), robot_ns=substep_ns[:n][sample[:n]])
+            atomic_write_json(writer.tmp_dir / TRUTH_JSON, {
+                "episode_id": task.episode_id, "blocks": list(env.blocks), "latency_s": rec.latency_s,
+                "jitter_s": rec.jitter_s, "drop_rate": rec.drop_rate, "time_step_s": C.TIME_STEP, "epoch_ns": epoch,
+                "first_tick_substep": first_tick, "substeps_per_step": per_step, "oracle_actions": actions,
+                "sim": sim, "prompts": [], "behaviours": [], "labels": label_truth,
+            })
+            if labelled:
+                row = (task.episode_id, 0, end_frame, instruction, ANNOTATOR, f"{task.episode_id}-L000")
+                table = pa.table({c: pa.array([v], pa.int64() if c.endswith("_frame") else pa.string())
+                                  for c, v in zip(LABEL_COLUMNS, row)})
+                atomic_write_bytes(task.out / LABELS_DIR / f"{task.episode_id}.csv", _csv_bytes(table))
+            else:  # a failure kept out of the labels: no stale label file of an earlier run either
+                (task.out / LABELS_DIR / f"{task.episode_id}.csv").unlink(missing_ok=True)
+            writer.set_metadata(extra={"generator": "ltdata.sim.oracle_collect", "seed": rec.seed, "fingerprint": fp,
+                                       "block_set": rec.block_set, "blocks": list(env.blocks),
+                                       "physics_hz": 1 / C.TIME_STEP, "result": result, "sim": sim})
+    finally:
+        env.close()
+    return OracleEpisode(**result, wall_s=time.perf_counter() - t_wall)
+
+
+def collect_oracle(out: str | Path, cfg: OracleCollectConfig, *, executor: Executor | None = None,
+                   progress: Callable[[OracleEpisode], None] | None = None) -> OracleReport:
+    """Record every planned oracle episode under `out` (raw/ and labels/); finished ones are kept."""
+    cfg.validate()
+    out = Path(out).resolve()
+    remove_leftover_dirs(out / RAW_DIR)
+    tasks = [OracleTask(out, cfg, eid, fam, i, pos) for pos, (eid, fam, i) in enumerate(cfg.plan())]
+    return OracleReport(out, run_episodes(record_oracle_episode, tasks, executor, progress))

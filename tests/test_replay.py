@@ -1,0 +1,61 @@
+"""`ltdata replay`: oracle episodes through collect -> ingest -> relabel-join -> publish replay as recorded,
+and a defect in the actions (one tick off) shows as a large error and a changed verdict."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from ltdata.sim.collect import CollectConfig
+from ltdata.sim.demonstrations import oracle_dataset
+from ltdata.sim.oracle_collect import OracleCollectConfig
+from ltdata.sim.replay import load_jobs, replay_dataset, replay_episode, replay_png
+
+LATENCY = 0.08
+CFG = OracleCollectConfig(families=("block2block",), episodes=2,
+                          recorder=CollectConfig(block_set="BLOCK_4", latency_s=LATENCY, seed=3))
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return oracle_dataset(tmp_path_factory.mktemp("replay"), CFG, latency=LATENCY)
+
+
+def test_oracle_episodes_replay_as_recorded(dataset, tmp_path):
+    report = replay_dataset(dataset)
+    assert [e.skipped for e in report.episodes] == [None, None]
+    for e in report.episodes:
+        assert e.recorded_success is True and e.replayed_success is True and e.reset == "seed"
+        assert e.max_target_error_m < 1e-6  # the commanded target: the actions' sum, float32 only
+        assert e.max_block_error_m < 1e-3 and e.max_effector_error_m < 1e-3
+    s = report.summary()
+    assert s["success_agreement"] == 1.0 and s["replayed"] == 2
+    png = replay_png(report.worst(), tmp_path / "worst.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_actions_one_tick_late_are_caught(dataset):
+    """The check can fail: the same episode with its actions shifted by one step (an off-by-one in sync)."""
+    _, jobs = load_jobs(dataset, None)
+    for job in jobs:
+        late = np.concatenate([np.zeros((1, 2)), job.actions[:-1]])
+        bad = replay_episode(replace(job, actions=late))
+        assert bad.max_target_error_m > 5e-3  # a whole step of the commanded path
+        good = replay_episode(job)
+        assert bad.max_block_error_m > 100 * max(good.max_block_error_m, 1e-5)
+
+
+def test_replay_cli(dataset, tmp_path):
+    from cli.main import app
+
+    png = tmp_path / "w.png"
+    res = CliRunner().invoke(app, ["replay", str(dataset), "--episodes", "1", "--png", str(png), "--json"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert doc["summary"]["replayed"] == 1 and doc["summary"]["success_agreement"] == 1.0 and png.exists()
+    res = CliRunner().invoke(app, ["replay", str(tmp_path / "nope")])
+    assert res.exit_code == 3 and "no meta/info.json" in res.output
