@@ -27,7 +27,8 @@ TARGET_SPEEDUP = 1.6
 
 def run(workers: int, size: tuple[int, int], episodes: int, seconds: float) -> tuple[float, float]:
     """(simulated minutes per wall minute, render share) of one collection."""
-    cfg = CollectConfig(minutes=episodes * seconds / 60, episode_minutes=seconds / 60, width=size[0], height=size[1], seed=1)
+    cfg = CollectConfig(minutes=episodes * seconds / 60, episode_minutes=seconds / 60, width=size[0], height=size[1],
+                        seed=1)
     root = Path(tempfile.mkdtemp(prefix="ltdata-bench-collect-"))
     try:
         t = time.perf_counter()
@@ -55,8 +56,9 @@ def main() -> None:
     small, large = speed[((320, 180), 2)] / speed[((320, 180), 1)], speed[((640, 360), 2)] / speed[((640, 360), 1)]
     size_cost = speed[((320, 180), 1)] / speed[((640, 360), 1)]
     print(f"\n2-worker speed-up: {small:.2f}x at 320x180, {large:.2f}x at 640x360; 640x360 costs {size_cost:.2f}x")
-    print(json.dumps({"bench": "collect", "speedup_2_workers": round(small, 3), "speedup_2_workers_640": round(large, 3),
-                      "cost_640_vs_320": round(size_cost, 3), "sim_min_per_wall_min_1w": round(speed[((320, 180), 1)], 3),
+    print(json.dumps({"bench": "collect", "speedup_2_workers": round(small, 3),
+                      "speedup_2_workers_640": round(large, 3), "cost_640_vs_320": round(size_cost, 3),
+                      "sim_min_per_wall_min_1w": round(speed[((320, 180), 1)], 3),
                       "target": TARGET_SPEEDUP, "met": bool(small >= TARGET_SPEEDUP)}))
 
 

@@ -71,7 +71,8 @@ def main() -> None:
     rows = [("stock LeRobotDataset + delta_timestamps", n_stock / t_stock),
             ("ltdata WindowStream", n_ours / t_ours),
             ("ltdata WindowStream, decoded-frame cache", n_cached / t_cached)]
-    print(f"{spec.episodes} episodes, {n_stock} / {n_ours} / {n_cached} items (full batches) of {HISTORY} frames at {spec.height}x{spec.width}, "
+    print(f"{spec.episodes} episodes, {n_stock} / {n_ours} / {n_cached} items (full batches) of {HISTORY} frames "
+          f"at {spec.height}x{spec.width}, "
           f"batch {args.batch_size}, {args.workers} workers")
     print(f"{'loader':<44} {'items/s':>10} {'vs stock':>9}")
     for name, rate in rows:

@@ -44,7 +44,8 @@ def train_config(args: argparse.Namespace, cache: Path):
     """A small LAVA (the paper's structure, narrower) and a loader fit for a few hundred samples."""
     from ltdata.policy.train import TrainConfig
 
-    cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=max(args.steps // 4, 1),
+    cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule,
+                      warmup_steps=args.warmup_steps, val_every=max(args.steps // 4, 1),
                       checkpoint_every=args.steps, log_every=25, tensorboard=False, stop_loss=args.stop_loss,
                       time_budget_s=args.train_minutes * 60)
     m = cfg.model
@@ -87,6 +88,9 @@ def main() -> None:
     ap.add_argument("--d-model", type=int, default=64, help="token width (the paper: 128)")
     ap.add_argument("--token-levels", default="2,3,4", help="pyramid levels made visual tokens (the paper: 2,3,4)")
     ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default="cosine",
+                    help="cosine: the rate falls to 0 at --steps, so the fit settles instead of bouncing")
+    ap.add_argument("--warmup-steps", type=int, default=0)
     ap.add_argument("--stop-loss", type=float, default=0.02, help="stop once the logged training loss is below this")
     ap.add_argument("--train-minutes", type=float, default=0.0, help="training wall-clock budget (0: none)")
     ap.add_argument("--max-steps", type=int, default=100, help="evaluation step limit per episode")
@@ -139,7 +143,7 @@ def main() -> None:
           f"wall, {cpu_min:.1f} CPU minutes")
     print(json.dumps({"bench": "memorise", "episodes": args.episodes, "steps": meta["step"],
                       "image_size": args.image_size,
-                      "d_model": args.d_model, "token_levels": args.token_levels,
+                      "d_model": args.d_model, "token_levels": args.token_levels, "lr_schedule": args.lr_schedule,
                       "channels": args.channels, "first_train_loss": round(losses[0], 4),
                       "final_train_loss": round(losses[-1], 4), "lava_train_success": round(success["lava"][0], 3),
                       "oracle_train_success": round(success["oracle"][0], 3),

@@ -59,7 +59,8 @@ def build_store(workdir: Path, n: int, duration: float) -> Store:
         for r in st.runs().to_pylist():
             for a in range(0, max(1, r["n_steps"] - SEG_LEN + 1), SEG_STRIDE):
                 b = min(r["n_steps"], a + SEG_LEN) - 1
-                rows.append(dict(segment_id=f"{r['episode_id']}-{r['run']}-{a}", episode_id=r["episode_id"], run=r["run"],
+                rows.append(dict(segment_id=f"{r['episode_id']}-{r['run']}-{a}", episode_id=r["episode_id"],
+                                 run=r["run"],
                                  first_step=a, last_step=b, n_steps=b - a + 1, start_ns=0, end_ns=0,
                                  instruction_raw=f"push block {a % 7}", instruction=f"push block {a % 7}", annotator="",
                                  label_id="", source_file="", source_row=0, count=1))
@@ -100,7 +101,7 @@ def run_floor(store: Store, out: Path) -> int:
         frames = decode_needed(store, eid, sels, Resize(320, 180))
         # one encoder per source: the fewest starts
         video = lerobot_fmt.VideoPiece(out / f"{eid}.mp4", 5, 320, 180, codec)
-        for p, sel, _ in sels:
+        for _, sel, _ in sels:
             video.start_episode()
             for k in sel:
                 video.add(frames[int(k)])
@@ -112,7 +113,8 @@ def run_lerobot(store: Store, out: Path) -> int:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     shutil.rmtree(out, ignore_errors=True)
-    feats = {schema.lerobot_image_key("main"): {"dtype": "video", "shape": (180, 320, 3), "names": ["height", "width", "channels"]}}
+    feats = {schema.lerobot_image_key("main"): {"dtype": "video", "shape": (180, 320, 3),
+                                                "names": ["height", "width", "channels"]}}
     for f in schema.VECTOR_FEATURES:
         feats[f.lerobot] = {"dtype": "float32", "shape": f.shape, "names": list(f.names)}
     ds = LeRobotDataset.create("bench/lerobot", fps=5, features=feats, root=out, robot_type="xarm6", use_videos=True,
@@ -209,7 +211,8 @@ def main() -> None:
     vs_floor = t["ltdata"] / t["floor"]
     speedup = t["lerobot"] / t["ltdata"]
     print(f"\nltdata / floor = {vs_floor:.2f}x (target <= 1.3x); LeRobot path / ltdata = {speedup:.2f}x (target >= 4x)")
-    print(json.dumps({"bench": "publish_lerobot", "ltdata_vs_floor": round(vs_floor, 3), "speedup_vs_lerobot": round(speedup, 2),
+    print(json.dumps({"bench": "publish_lerobot", "ltdata_vs_floor": round(vs_floor, 3),
+                      "speedup_vs_lerobot": round(speedup, 2),
                       "frames_per_s": round(frames / t["ltdata"], 1), "psnr_db": round(psnr["ltdata"], 1),
                       "target": "ltdata_vs_floor <= 1.3 and speedup_vs_lerobot >= 4",
                       "met": bool(vs_floor <= 1.3 and speedup >= 4)}))

@@ -7,8 +7,9 @@ processes), the median of ``--rounds`` interleaved rounds (the machine may be sh
 exposes both sides to the same load). Printed beside it: CPU ms/step (all processes of a side; it
 does not depend on the load) and the cores a side got (CPU seconds / wall seconds). With Linux's
 sched_autogroup (on here) the CPU is shared between sessions, not processes: while another session
-is busy, the two workers together get what one process gets, and no parallel speedup can show. "Equal output": both datasets, read back with TFDS, hold the same
-decoded steps in the same order. TensorFlow is imported before either side is timed.
+is busy, the two workers together get what one process gets, and no parallel speedup can show.
+"Equal output": both datasets, read back with TFDS, hold the same decoded steps in the same order.
+TensorFlow is imported before either side is timed.
 
     .venv/bin/python benchmarks/publish_rlds.py [--quick] [--workers 2] [--rounds 3]
 """
@@ -16,6 +17,7 @@ decoded steps in the same order. TensorFlow is imported before either side is ti
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import shutil
@@ -86,11 +88,12 @@ def baseline_builder(spec: rlds.RldsSpec, items: list[tuple[str, int, int]]):
                 flags = rlds.step_flags(n, ep.completed)
                 instr = rlds.instruction_array(ep.instructions[0])
                 steps = []
+                effector, target = ep.vectors[schema.EFFECTOR.store], ep.vectors[schema.EFFECTOR_TARGET.store]
                 for i in range(n):
                     steps.append({
                         "observation": {"rgb": rlds.encode_jpeg(ep.images["rgb"][i], spec.jpeg_quality),
-                                        "effector_translation": ep.vectors[schema.EFFECTOR.store][i].astype(np.float32),
-                                        "effector_target_translation": ep.vectors[schema.EFFECTOR_TARGET.store][i].astype(np.float32),
+                                        "effector_translation": effector[i].astype(np.float32),
+                                        "effector_target_translation": target[i].astype(np.float32),
                                         "instruction": instr},
                         "action": ep.vectors[schema.ACTION.store][i].astype(np.float32),
                         schema.RLDS_LANGUAGE: ep.instructions[i], **{k: v[i] for k, v in flags.items()}})
@@ -156,8 +159,8 @@ def main() -> None:
             last = r == rounds - 1
             builder = plain(data_dir=str(work / f"base{r}"))
             times["base"].append(timed(builder.download_and_prepare))
-            times["ours"].append(timed(lambda: rlds.write_dataset(work / f"ours{r}", ours_spec, items, episode,
-                                                                  workers=args.workers)))
+            times["ours"].append(timed(functools.partial(rlds.write_dataset, work / f"ours{r}", ours_spec, items,
+                                                         episode, workers=args.workers)))
             if not last:  # keep the disk small; the last round's datasets are compared
                 shutil.rmtree(work / f"base{r}")
                 shutil.rmtree(work / f"ours{r}")
@@ -183,7 +186,8 @@ def main() -> None:
               f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs); equal output (same decoded steps, same order per "
               f"episode): {equal} ({n_cmp} steps compared); {H}x{W} JPEG q{ours_spec.jpeg_quality}")
         print(json.dumps({"bench": "publish_rlds", "speedup_vs_tfds_builder": round(ratio, 3), "steps": total,
-                          "workers": args.workers, "rounds": rounds, "cores_used": {k: round(v, 2) for k, v in cores.items()},
+                          "workers": args.workers, "rounds": rounds,
+                          "cores_used": {k: round(v, 2) for k, v in cores.items()},
                           "cpu_ms_per_step": {k: round(v, 3) for k, v in cpu.items()},
                           "equal_output": bool(equal), "target": TARGET,
                           "met": bool(equal and ratio >= TARGET)}))

@@ -43,7 +43,8 @@ FPS = 30.0
 TARGET = 100_000.0
 
 
-def _episode_frames(rng: np.random.Generator, start_ns: int, n_frames: int, drop: float) -> tuple[np.ndarray, np.ndarray]:
+def _episode_frames(rng: np.random.Generator, start_ns: int, n_frames: int,
+                    drop: float) -> tuple[np.ndarray, np.ndarray]:
     slots = np.flatnonzero(rng.random(int(n_frames * (1 + 3 * drop)) + 10) >= drop)[:n_frames]
     capture = start_ns + np.rint(slots * (1e9 / FPS) * (1 + rng.normal(0, 2e-5))).astype(np.int64)
     video = np.rint(np.arange(n_frames) * 1e9 / FPS).astype(np.int64)
@@ -73,8 +74,8 @@ def build_store(root: Path, n_eps: int, minutes: float, seed: int = 0) -> Path:
                          "end_ns": first + (k0 + n - 1) * PERIOD})
         eps.append({"episode_id": eid, "robot_id": "arm", "operator": "op", "raw_dir": "", "primary_camera": "main",
                     "cameras": ["main"], "n_steps": sum(n for _, n in spans), "n_runs": len(spans), "start_ns": first,
-                    "end_ns": first + n_total * PERIOD, "duration_s": minutes * 60, "latency_s": 0.08, "latency_method": "configured",
-                    "fingerprint": f"fp{i}", "metadata": "{}"})
+                    "end_ns": first + n_total * PERIOD, "duration_s": minutes * 60, "latency_s": 0.08,
+                    "latency_method": "configured", "fingerprint": f"fp{i}", "metadata": "{}"})
     atomic_write_parquet(root / "episodes.parquet", pa.Table.from_pylist(eps, schema=EPISODE_TABLE_SCHEMA))
     atomic_write_parquet(root / "runs.parquet", pa.Table.from_pylist(runs, schema=RUN_TABLE_SCHEMA))
     cols = {k: np.concatenate([p[k] for _, p in parts]) for k in parts[0][1]}
@@ -83,8 +84,9 @@ def build_store(root: Path, n_eps: int, minutes: float, seed: int = 0) -> Path:
                       "fingerprint": pa.array([f"fp{i}" for i in range(n_eps)]).take(pa.array(ids)),
                       **{k: pa.array(v) for k, v in cols.items()}}, schema=PIECE_SCHEMA)
     write_index(root / INDEX_FILE, index)
-    atomic_write_json((root / INDEX_FILE).with_suffix(".json"), {"episodes": [e for e, _ in parts], "fingerprints": [f"fp{i}" for i in range(n_eps)],
-                                                                 "pieces": [int(p["first_frame"].size) for _, p in parts]})
+    atomic_write_json((root / INDEX_FILE).with_suffix(".json"), {
+        "episodes": [e for e, _ in parts], "fingerprints": [f"fp{i}" for i in range(n_eps)],
+        "pieces": [int(p["first_frame"].size) for _, p in parts]})
     return root
 
 
@@ -95,10 +97,11 @@ def write_label_batches(out: Path, n_labels: int, n_eps: int, minutes: float, fi
     start = rng.uniform(0, minutes * 60 - dur)
     # ~87k distinct instructions out of 300k (the paper's ratio): templates x objects x noise
     verbs, blocks = np.array(VERBS), np.array(BLOCKS)
-    words = np.array(["up", "down", "left", "right", "to the top left corner", "to the center", "next to the", "away from the",
-                      "a bit", "slightly"])
-    text = np.char.add(np.char.add(np.char.add(verbs[rng.integers(0, 4, n_labels)], " "), blocks[rng.integers(0, 8, n_labels)]),
-                       np.char.add(" ", words[rng.integers(0, 10, n_labels)]))
+    words = np.array(["up", "down", "left", "right", "to the top left corner", "to the center", "next to the",
+                      "away from the", "a bit", "slightly"])
+    verb = np.char.add(verbs[rng.integers(0, 4, n_labels)], " ")
+    verb_block = np.char.add(verb, blocks[rng.integers(0, 8, n_labels)])
+    text = np.char.add(verb_block, np.char.add(" ", words[rng.integers(0, 10, n_labels)]))
     tail = rng.integers(0, int(n_labels * 0.25), n_labels).astype(str)  # -> ~87k distinct of 300k, as in the paper
     text = np.where(rng.random(n_labels) < 0.3, np.char.add(np.char.add(text, " #"), tail), text)
     noisy = rng.random(n_labels)
@@ -135,7 +138,8 @@ print("RESULT", json.dumps({"wall_s": wall, "cpu_s": cpu, "peak_mb": r1.ru_maxrs
 
 def run_child(args: list[str]) -> dict:
     env = {"OMP_NUM_THREADS": "1"}
-    res = subprocess.run([sys.executable, "-c", CHILD, json.dumps(args)], capture_output=True, text=True, env={**os.environ, **env})
+    res = subprocess.run([sys.executable, "-c", CHILD, json.dumps(args)], capture_output=True, text=True,
+                         env={**os.environ, **env})
     if res.returncode:
         raise SystemExit(res.stderr[-3000:])
     return json.loads(res.stdout.split("RESULT", 1)[1])
@@ -150,9 +154,10 @@ def index_build_ms(root: Path, n: int, minutes: float) -> tuple[float, float]:
     for i in range(n):
         eid = f"cold{i:04d}"
         capture, video = _episode_frames(rng, 10**18 + i * 10**12, n_frames, 0.01)
+        receive = pa.array(capture + 80_000_000)
         f = pa.Table.from_arrays([pa.array(np.arange(n_frames)), pa.array(video // 33_333), pa.array(video / 1e9),
-                                  pa.array(np.arange(n_frames)), pa.array(capture + 80_000_000), pa.array(capture + 80_000_000),
-                                  pa.array(capture), pa.nulls(n_frames, pa.int64())], schema=FRAME_SCHEMA)
+                                  pa.array(np.arange(n_frames)), receive, receive, pa.array(capture),
+                                  pa.nulls(n_frames, pa.int64())], schema=FRAME_SCHEMA)
         (root / "episodes" / eid).mkdir(parents=True, exist_ok=True)
         pq.write_table(f, root / "episodes" / eid / "frames.main.parquet")
         eps.append({"episode_id": eid, "primary_camera": "main", "fingerprint": "x"})
@@ -162,7 +167,8 @@ def index_build_ms(root: Path, n: int, minutes: float) -> tuple[float, float]:
     from_frames = (time.perf_counter() - t) / n * 1e3
     for e in eps:
         d = root / "episodes" / e["episode_id"]
-        write_episode_timeline(EpisodeFiles(d), e["episode_id"], pq.read_table(d / "frames.main.parquet"), e["fingerprint"])
+        write_episode_timeline(EpisodeFiles(d), e["episode_id"], pq.read_table(d / "frames.main.parquet"),
+                               e["fingerprint"])
     shutil.rmtree(root / Path(INDEX_FILE).parent)
     t = time.perf_counter()
     load_index(Store(root), pa.Table.from_pylist(eps))
@@ -225,20 +231,24 @@ def main() -> None:
     rate = n_labels / full["wall_s"]
 
     def row(name: str, n: int, r: dict) -> tuple[str, ...]:
-        return (name, f"{n:,}", f"{r['wall_s']:.2f}", f"{r['cpu_s']:.2f}", f"{n / r['wall_s']:,.0f}" if n else "-", f"{r['peak_mb']:.0f}")
+        return (name, f"{n:,}", f"{r['wall_s']:.2f}", f"{r['cpu_s']:.2f}", f"{n / r['wall_s']:,.0f}" if n else "-",
+                f"{r['peak_mb']:.0f}")
 
-    rows = [row("relabel-join, all batches (median of 3)", n_labels, full), row("+ new batch (incremental)", n_labels // 30, incr),
-            row("unchanged re-run (fixed cost)", 0, again), ("per-row Python mapping (ratio)", "subset", "-", "-", f"{naive:,.0f}", "-")]
+    rows = [row("relabel-join, all batches (median of 3)", n_labels, full),
+            row("+ new batch (incremental)", n_labels // 30, incr), row("unchanged re-run (fixed cost)", 0, again),
+            ("per-row Python mapping (ratio)", "subset", "-", "-", f"{naive:,.0f}", "-")]
     print_table(f"relabel-join: {n_eps:,} episodes x {minutes:g} min, {n_labels:,} labels in 8 CSV files "
                 f"(store generated in {gen_s:.0f} s, not timed; {segs:,} segments)",
                 rows, ("run", "labels", "wall s", "cpu s", "labels/s", "peak MB"))
     print(f"  vectorized / per-row Python: {rate / naive:.1f}x; labels per CPU second: {n_labels / full['cpu_s']:,.0f}")
-    print(f"  one-off timeline index per episode: {cold_ms:.1f} ms from frame tables ({cold_ms * n_eps / 1e3:.0f} s for {n_eps:,}), "
+    print(f"  one-off timeline index per episode: {cold_ms:.1f} ms from frame tables "
+          f"({cold_ms * n_eps / 1e3:.0f} s for {n_eps:,}), "
           f"{ingested_ms:.1f} ms from the timeline files ingest writes ({ingested_ms * n_eps / 1e3:.0f} s)")
     walls = ", ".join(f"{r['wall_s']:.2f}" for r in runs)
     print(f"  files recorded: {len(meta['files'])}; all-batch runs: {walls} s; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(json.dumps({"bench": "relabel_join", "labels_per_s": round(rate), "labels_per_cpu_s": round(n_labels / full["cpu_s"]),
+    print(json.dumps({"bench": "relabel_join", "labels_per_s": round(rate),
+                      "labels_per_cpu_s": round(n_labels / full["cpu_s"]),
                       "peak_mb": round(full["peak_mb"]), "incremental_s": round(incr["wall_s"], 2),
                       "index_ms_per_episode": round(cold_ms, 2), "index_ms_per_ingested_episode": round(ingested_ms, 2),
                       "vs_per_row": round(rate / naive, 1), "target": TARGET, "met": bool(rate >= TARGET)}))

@@ -71,7 +71,8 @@ def main() -> None:
     print(f"{'no rendering':<34}{bare_sps:>16.1f}")
     print(f"fast / baseline: {fast_sps / base_sps:.2f}x   PSNR fast vs baseline: median {np.median(scores):.1f} dB, "
           f"min {np.min(scores):.1f} dB over {len(scores)} frames")
-    print(f"evaluator (oracle, block2block): {epm1:.1f} episodes/min with 1 worker, {epm2:.1f} with 2 ({epm2 / epm1:.2f}x)")
+    print(f"evaluator (oracle, block2block): {epm1:.1f} episodes/min with 1 worker, {epm2:.1f} with 2 "
+          f"({epm2 / epm1:.2f}x)")
     print(f"\nreference protocol: BLOCK_8, seed 0, {per_family} episodes/family, <= {C.DEFAULT_MAX_STEPS} steps")
     print(f"{'family':<30}{'oracle success':>15}{'oracle SPL':>12}{'random success':>16}{'random SPL':>12}")
     for fo, fr in zip(tables["oracle"].families, tables["random"].families):
@@ -83,8 +84,9 @@ def main() -> None:
     ratio, workers = fast_sps / base_sps, epm2 / epm1
     met = bool(ratio >= 2.0 and np.median(scores) >= 35 and np.min(scores) >= 30 and workers >= 1.7)
     print(json.dumps({"bench": "sim", "fast_vs_baseline": round(ratio, 2), "target": 2.0,
-                      "psnr_median_db": round(float(np.median(scores)), 1), "psnr_min_db": round(float(np.min(scores)), 1),
-                      "workers_2_vs_1": round(workers, 2), "workers_target": 1.7, "p_ge_l_share": round(float(bound_ok), 3),
+                      "psnr_median_db": round(float(np.median(scores)), 1),
+                      "psnr_min_db": round(float(np.min(scores)), 1), "workers_2_vs_1": round(workers, 2),
+                      "workers_target": 1.7, "p_ge_l_share": round(float(bound_ok), 3),
                       "met": met}))
 
 

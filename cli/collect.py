@@ -5,25 +5,40 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import click
 import typer
+from typer.core import TyperCommand
 
 from ltdata.errors import LtdataError
 from ltdata.extras import require_extra
 
-from .common import console, counts_text, out, parse_list, parse_size, progress_bar, user_errors
+from .common import (
+    build_executor,
+    console,
+    counts_text,
+    executor_option,
+    out,
+    parse_list,
+    parse_size,
+    progress_bar,
+    ray_address_option,
+    user_errors,
+    workers_option,
+)
 
 SIM_ONLY = ("minutes", "episode_minutes", "size", "latency", "jitter", "drop_rate", "labels", "noisy_share",
-            "block_set", "workers", "as_json", "policy", "families", "episodes", "max_steps", "keep_failures")
+            "block_set", "workers", "executor", "ray_address", "as_json", "policy", "families", "episodes", "max_steps",
+            "keep_failures")
 ORACLE_ONLY = ("families", "episodes", "max_steps", "keep_failures")
 PLAY_ONLY = ("minutes", "episode_minutes", "labels", "noisy_share")
 
 
-def collect_sim(out_dir: Path, cfg, workers: int, as_json: bool) -> dict:
-    """Run the simulated collection with a progress bar; print and return its summary."""
-    from ltdata.executor import LocalExecutor
+def collect_sim(out_dir: Path, cfg, executor, as_json: bool) -> dict:
+    """Run the simulated collection on `executor` with a progress bar; print and return its summary."""
     from ltdata.sim.collect import LABELS_DIR, RAW_DIR, CollectTruth, collect, success_agreement
 
     plan = cfg.validate().episode_plan()
+    executor.check_paths([], [out_dir])  # workers write the episodes and labels
     with progress_bar() as bar:
         task = bar.add_task("collecting simulated play", total=len(plan), extra="")
         done = [0.0]
@@ -32,7 +47,7 @@ def collect_sim(out_dir: Path, cfg, workers: int, as_json: bool) -> dict:
             done[0] += result.sim_s / 60
             bar.update(task, advance=1, extra=f"{done[0]:.2f} sim min")
 
-        report = collect(out_dir, cfg, executor=LocalExecutor(workers), progress=on_episode)
+        report = collect(out_dir, cfg, executor=executor, progress=on_episode)
     summary = report.summary()
     agree = total = 0
     for ep in report.episodes:
@@ -58,13 +73,13 @@ def collect_sim(out_dir: Path, cfg, workers: int, as_json: bool) -> dict:
     return summary
 
 
-def collect_oracle_sim(out_dir: Path, cfg, workers: int, as_json: bool) -> dict:
-    """Record oracle demonstrations with a progress bar; print and return the summary."""
-    from ltdata.executor import LocalExecutor
+def collect_oracle_sim(out_dir: Path, cfg, executor, as_json: bool) -> dict:
+    """Record oracle demonstrations on `executor` with a progress bar; print and return the summary."""
     from ltdata.sim.collect import LABELS_DIR, RAW_DIR
     from ltdata.sim.oracle_collect import collect_oracle
 
     plan = cfg.validate().plan()
+    executor.check_paths([], [out_dir])  # workers write the episodes and labels
     with progress_bar() as bar:
         task = bar.add_task("oracle demonstrations", total=len(plan), extra="")
         wins = [0]
@@ -73,7 +88,7 @@ def collect_oracle_sim(out_dir: Path, cfg, workers: int, as_json: bool) -> dict:
             wins[0] += result.success
             bar.update(task, advance=1, extra=f"{wins[0]} successes")
 
-        report = collect_oracle(out_dir, cfg, executor=LocalExecutor(workers), progress=on_episode)
+        report = collect_oracle(out_dir, cfg, executor=executor, progress=on_episode)
     summary = report.summary()
     if as_json:
         out.print_json(json.dumps(summary))
@@ -90,22 +105,43 @@ def collect_oracle_sim(out_dir: Path, cfg, workers: int, as_json: bool) -> dict:
     return summary
 
 
-def _collect_robot(ctx: typer.Context, robot: list[str], out_dir: Path) -> None:
-    """Hand over to the robot recorder (cli/run.py) with the flags it owns."""
+ROBOT_PROG = "ltdata collect --robot"
+
+
+def _robot_recorder() -> click.Command:
+    """The robot recorder (cli/run.py) as its own command, with the plain help of the main app."""
     from typer.main import get_command
 
     from .run import collect_robot_command
 
+    sub = typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None)
+    sub.command()(collect_robot_command)
+    return get_command(sub)
+
+
+class CollectCommand(TyperCommand):
+    """`collect`, whose `--help` is the robot recorder's when `--robot` is on the line (its flags are the
+    recorder's, not the simulator's)."""
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        line = args[:args.index("--")] if "--" in args else args
+        wants_help = any(a in ctx.help_option_names for a in line)
+        if wants_help and any(a == "--robot" or a.startswith("--robot=") for a in line):
+            _robot_recorder().main(args=["--help"], prog_name=ROBOT_PROG, standalone_mode=False)
+            ctx.exit(0)
+        return super().parse_args(ctx, args)
+
+
+def _collect_robot(ctx: typer.Context, robot: list[str], out_dir: Path) -> None:
+    """Hand over to the robot recorder with the flags it owns."""
     defaults = {p.name: p.default for p in ctx.command.params}
     given = [f"--{name.replace('_', '-')}" for name in SIM_ONLY if ctx.params[name] != defaults[name]]
     if given:
         raise LtdataError(f"{', '.join(given)} only apply to --sim collections")
-    sub = typer.Typer(add_completion=False)
-    sub.command()(collect_robot_command)
     args = [a for r in robot for a in ("--robot", r)] + ["--out", str(out_dir), *ctx.args]
     if ctx.params["seed"] != defaults["seed"]:
         args += ["--seed", str(ctx.params["seed"])]
-    get_command(sub).main(args=args, prog_name="ltdata collect --robot")
+    _robot_recorder().main(args=args, prog_name=ROBOT_PROG)
 
 
 @user_errors
@@ -113,7 +149,8 @@ def collect_command(
     ctx: typer.Context,
     sim: bool = typer.Option(False, "--sim", help="Collect simulated play (scripted operator, ground truth kept)."),
     robot: list[str] = typer.Option([], "--robot", help="Record on real robots instead: [NAME=]xarm:IP (repeat); "
-                                    "the recorder's own flags (--camera, --teleop, ...) follow."),
+                                    "the recorder's own flags (--camera, --teleop, --no-terminal, ...) "
+                                    "follow; `ltdata collect --robot --help` lists them."),
     out_dir: Path = typer.Option(..., "--out", "-o", help="Output folder: raw/ episodes and labels/ (sim)."),
     minutes: float = typer.Option(1.0, help="Simulated minutes in total."),
     episode_minutes: float = typer.Option(10.0, help="Longest episode (minutes); the total is split evenly."),
@@ -131,7 +168,9 @@ def collect_command(
     max_steps: int = typer.Option(200, help="Oracle: control steps before an episode counts as failed."),
     keep_failures: bool = typer.Option(False, "--keep-failures", help="Oracle: label failed episodes too."),
     seed: int = typer.Option(0, help="Everything (layouts, play, camera noise, labels) follows from it."),
-    workers: int = typer.Option(1, "--workers", "-j", help="Episodes simulated in parallel."),
+    workers: int | None = workers_option("Episodes simulated in parallel."),
+    executor: str | None = executor_option(),
+    ray_address: str | None = ray_address_option(),
     as_json: bool | None = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Record raw collect episodes: simulated play with hindsight labels (--sim) or teleoperation (--robot)."""
@@ -156,14 +195,15 @@ def collect_command(
     cfg = CollectConfig(minutes=minutes, episode_minutes=episode_minutes, width=w, height=h, latency_s=latency,
                         jitter_s=jitter, drop_rate=drop_rate, labels_per_episode=labels, noisy_share=noisy_share,
                         block_set=block_set, seed=seed)
+    ex = build_executor(executor, ray_address, workers)
     if policy == "oracle":
         from ltdata.sim.oracle_collect import OracleCollectConfig
 
         fams = tuple(parse_list(families))
         oracle = OracleCollectConfig(fams, episodes, max_steps, keep_failures, recorder=cfg)
-        collect_oracle_sim(out_dir, oracle, workers, bool(as_json))
+        collect_oracle_sim(out_dir, oracle, ex, bool(as_json))
         return
-    collect_sim(out_dir, cfg, workers, bool(as_json))
+    collect_sim(out_dir, cfg, ex, bool(as_json))
 
 
 # Unknown flags are the robot recorder's: collect them for it.

@@ -1,4 +1,4 @@
-"""Shared CLI plumbing: error display, progress bars, reject summaries."""
+"""Shared CLI plumbing: error display, progress bars, reject summaries, the executor options."""
 
 from __future__ import annotations
 
@@ -16,8 +16,9 @@ from rich.measure import Measurement
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from ltdata.config import Override, describe_overrides
-from ltdata.errors import EXIT_FAILURE, LtdataError
+from ltdata.config import ExecutorConfig, Override, describe_overrides
+from ltdata.errors import EXIT_FAILURE, LtdataError, UsageError
+from ltdata.executor import EXECUTORS, Executor, make_executor
 from ltdata.extras import require_extra
 from ltdata.progress import ProgressEvent
 from ltdata.schema import Reject
@@ -67,6 +68,40 @@ def user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
             raise typer.Exit(EXIT_FAILURE) from None
 
     return wrapper
+
+
+def executor_option() -> Any:
+    """`--executor local|ray` of every batch command (docs/scale.md)."""
+    return typer.Option(None, "--executor", help="Where episodes run: local (this machine's processes) | ray "
+                        "(a Ray cluster; pip extra [ray]). Default: the pipeline's [executor], else local.")
+
+
+def ray_address_option() -> Any:
+    """`--ray-address ADDR` of every batch command."""
+    return typer.Option(None, "--ray-address", help="With --executor ray: auto (the running cluster), local "
+                        "(start one here) or a cluster address. Default: a running cluster, else start one here.")
+
+
+def workers_option(what: str) -> Any:
+    """`--workers/-j N`: local worker processes, or the CPUs of a Ray instance started here."""
+    return typer.Option(None, "--workers", "-j", help=f"{what} (default 1; with --executor ray: the CPUs of a "
+                        "Ray instance started here, default all).")
+
+
+def build_executor(kind: str | None, ray_address: str | None, workers: int | None,
+                   configured: ExecutorConfig | None = None) -> Executor:
+    """The executor of a command: its flags first, then the pipeline's [executor] section, then local
+    with one worker. Ray missing is one line naming the extra (`RayExecutor`)."""
+    cfg = configured or ExecutorConfig()
+    chosen = kind or cfg.kind
+    if chosen not in EXECUTORS:
+        raise UsageError(f"--executor {chosen!r}: choose {' or '.join(EXECUTORS)}")
+    if ray_address and chosen != "ray":
+        raise UsageError("--ray-address only applies with --executor ray")
+    if workers is not None and workers < 1:
+        raise UsageError(f"--workers {workers}: must be at least 1")
+    return make_executor(chosen, workers if workers is not None else (cfg.workers or None),
+                         ray_address or cfg.ray_address or None)
 
 
 def print_overrides(overrides: list[Override]) -> None:

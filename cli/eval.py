@@ -11,7 +11,30 @@ from rich.table import Table
 from ltdata.files import atomic_write_json
 from ltdata.sim import constants as C
 
-from .common import console, out, parse_list, print_table, progress_bar, require_policy_extras, user_errors
+from .common import (
+    build_executor,
+    console,
+    executor_option,
+    out,
+    parse_list,
+    print_table,
+    progress_bar,
+    ray_address_option,
+    require_policy_extras,
+    user_errors,
+    workers_option,
+)
+
+
+def _print_conditions(block_set: str, families: tuple[str, ...]) -> None:
+    """`--list-conditions`: the paper's task conditions of the families, one a line."""
+    from ltdata.sim.env import block_pool
+    from ltdata.sim.tasks import conditions
+
+    conds = conditions(block_pool(block_set)[0], families)
+    for c in conds:
+        out.print(c.label(), highlight=False, soft_wrap=True)
+    console.print(f"{len(conds)} task conditions", highlight=False)
 
 
 @user_errors
@@ -22,7 +45,9 @@ def eval_command(
     episodes: int = typer.Option(C.DEFAULT_EPISODES, help="Episodes per family."),
     max_steps: int = typer.Option(C.DEFAULT_MAX_STEPS, help="Control steps before an episode counts as failed."),
     seed: int = typer.Option(0, help="Same seed -> same episodes and numbers, whatever --workers."),
-    workers: int = typer.Option(1, "--workers", "-j", help="Episodes run in parallel processes."),
+    workers: int | None = workers_option("Episodes run in parallel processes."),
+    executor: str | None = executor_option(),
+    ray_address: str | None = ray_address_option(),
     block_set: str = typer.Option("BLOCK_8", help="BLOCK_4 | BLOCK_8 | REAL_8 | RANDOM_<k>."),
     control_rate: float = typer.Option(C.DEFAULT_CONTROL_RATE_HZ, help="Environment control rate (10 or 5 Hz)."),
     video_dir: Path | None = typer.Option(None, help="Write MP4s (instruction overlaid) of the first --videos "
@@ -37,19 +62,14 @@ def eval_command(
     """Evaluate a policy in the simulator: success rate (Wilson 95 % CI) and SPL (bootstrap CI) per family."""
     require_policy_extras("ltdata eval", policy, ["sim"])
     from ltdata.sim.evaluate import EvalConfig, evaluate
-    from ltdata.sim.tasks import conditions
 
     fams = tuple(parse_list(families))
     if list_conditions:
-        from ltdata.sim.env import block_pool
-
-        conds = conditions(block_pool(block_set)[0], fams)
-        for c in conds:
-            out.print(c.label(), highlight=False, soft_wrap=True)
-        console.print(f"{len(conds)} task conditions", highlight=False)
+        _print_conditions(block_set, fams)
         return
-    cfg = EvalConfig(policy=policy, families=fams, episodes=episodes, max_steps=max_steps, seed=seed, workers=workers,
-                     block_set=block_set, control_rate_hz=control_rate,
+    ex = build_executor(executor, ray_address, workers)
+    cfg = EvalConfig(policy=policy, families=fams, episodes=episodes, max_steps=max_steps, seed=seed,
+                     workers=workers or 1, block_set=block_set, control_rate_hz=control_rate,
                      video_dir=str(video_dir) if video_dir else None, videos=videos, device=device)
     with progress_bar() as bar:
         task = bar.add_task("episodes", total=len(fams) * episodes, extra="")
@@ -59,7 +79,7 @@ def eval_command(
             wins[0] += r.success
             bar.update(task, advance=1, extra=f"{wins[0]} successes")
 
-        report = evaluate(cfg, progress=on_result)
+        report = evaluate(cfg, progress=on_result, executor=ex)
     data = report.to_dict()
     if out_path is not None:
         atomic_write_json(out_path, data)

@@ -9,19 +9,23 @@ import typer
 
 from ltdata.config import Override, Pipeline, apply_overrides, gather_overrides, load_pipeline
 from ltdata.errors import LtdataError
-from ltdata.executor import LocalExecutor
+from ltdata.executor import Executor
 from ltdata.extras import require_extra
 from ltdata.stages.ingest import ingest
 
 from .common import (
     bar_progress,
+    build_executor,
     console,
     counts_text,
+    executor_option,
     out,
     print_overrides,
     print_rejects,
     progress_bar,
+    ray_address_option,
     user_errors,
+    workers_option,
 )
 
 
@@ -36,7 +40,9 @@ def ingest_command(
     control_rate: float | None = typer.Option(None, help="Output control rate (Hz)."),
     frame_choice: str | None = typer.Option(None, help="latest | nearest frame per tick."),
     time_unit: str | None = typer.Option(None, help="Time unit of robot log and frame times: s|ms|us|ns|auto."),
-    workers: int = typer.Option(1, "--workers", "-j", help="Episodes processed in parallel."),
+    workers: int | None = workers_option("Episodes processed in parallel."),
+    executor: str | None = executor_option(),
+    ray_address: str | None = ray_address_option(),
     strict: bool = typer.Option(False, help="Fail at the first rejected episode (dropped ticks are data, not errors)."),
     strict_ticks: bool = typer.Option(False, help="Fail at the first reject of any kind, dropped ticks included."),
     qa: bool = typer.Option(True, help="Write a sync QA picture per episode."),
@@ -54,14 +60,17 @@ def ingest_command(
         Override("camera.time_unit", time_unit, "--time-unit"),
     ])
     pipe = apply_overrides(load_pipeline(pipeline), overrides)
-    if source == "rlds":
-        _ingest_rlds(raw_dir, out_dir, pipe, strict, as_json, overrides, workers)
-        return
-    if source != "raw":
+    if source not in ("raw", "rlds"):
         raise LtdataError(f"--from {source!r}: choose raw or rlds")
+    if source == "rlds":
+        require_extra("tensorflow_datasets", "rlds", "ltdata ingest --from rlds")
+    ex = build_executor(executor, ray_address, workers, pipe.executor)
+    if source == "rlds":
+        _ingest_rlds(raw_dir, out_dir, pipe, strict, as_json, overrides, ex)
+        return
     with progress_bar() as bar:
         on_progress = bar_progress(bar, {"latency": "estimating latency", "sync": "syncing episodes"})
-        report = ingest(raw_dir, out_dir, pipe, executor=LocalExecutor(workers), strict=strict,
+        report = ingest(raw_dir, out_dir, pipe, executor=ex, strict=strict,
                         strict_ticks=strict_ticks, qa_plots=qa, progress=on_progress)
     s = {**report.summary(), "latency": _latencies(report.latencies), "overrides": [o.to_dict() for o in overrides]}
     if as_json:
@@ -102,14 +111,13 @@ def _latencies(chosen: list[dict]) -> list[dict]:
 
 
 def _ingest_rlds(rlds_dir: Path, out_dir: Path, pipe: Pipeline, strict: bool, as_json: bool,
-                 overrides: list[Override], workers: int = 1) -> None:
+                 overrides: list[Override], executor: Executor) -> None:
     """`--from rlds`: import an RLDS dataset (frames as encoded-image sources, instructions as segments)."""
-    require_extra("tensorflow_datasets", "rlds", "ltdata ingest --from rlds")
     from ltdata.stages.import_rlds import import_rlds
 
     with progress_bar() as bar:
         on_progress = bar_progress(bar, {"import": "importing RLDS episodes"})
-        report = import_rlds(rlds_dir, out_dir, pipe, executor=LocalExecutor(workers), strict=strict,
+        report = import_rlds(rlds_dir, out_dir, pipe, executor=executor, strict=strict,
                              progress=on_progress)
     s = {**report.summary(), "overrides": [o.to_dict() for o in overrides]}
     if as_json:

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from .annotate import annotate_command, view_command
-from .collect import COLLECT_CONTEXT, collect_command
+from .collect import COLLECT_CONTEXT, CollectCommand, collect_command
 from .common import console, out, user_errors
 from .eval import eval_command
 from .ingest import ingest_command
@@ -52,7 +52,7 @@ app.command("merge")(merge_command)
 app.command("relabel-join")(relabel_join_command)
 app.command("stats")(stats_command)
 app.command("run")(run_command)
-app.command("collect", context_settings=COLLECT_CONTEXT)(collect_command)
+app.command("collect", cls=CollectCommand, context_settings=COLLECT_CONTEXT)(collect_command)
 app.command("replay")(replay_command)
 app.add_typer(labels_app, name="labels")
 app.command("annotate")(annotate_command)

@@ -9,19 +9,22 @@ import typer
 
 from ltdata.config import Override, apply_overrides, gather_overrides, load_pipeline
 from ltdata.errors import EXIT_FAILURE
-from ltdata.executor import LocalExecutor
 from ltdata.extras import require_extra
 
 from .common import (
     bar_progress,
+    build_executor,
     console,
     counts_text,
+    executor_option,
     out,
     parse_size,
     print_overrides,
     print_rejects,
     progress_bar,
+    ray_address_option,
     user_errors,
+    workers_option,
 )
 
 
@@ -53,7 +56,9 @@ def publish_command(
     image_size: str | None = typer.Option(None, help="WIDTHxHEIGHT of published frames (default: pipeline output)."),
     validation_share: float | None = typer.Option(None, help="Share of collect episodes in the validation split."),
     append: bool = typer.Option(False, help="Add the store's new episodes to an existing dataset."),
-    workers: int = typer.Option(1, "--workers", "-j", help="Store episodes decoded/encoded in parallel."),
+    workers: int | None = workers_option("Store episodes decoded/encoded in parallel."),
+    executor: str | None = executor_option(),
+    ray_address: str | None = ray_address_option(),
     strict: bool = typer.Option(False, help="Fail at the first reject."),
     set_: list[str] = typer.Option([], "--set", help="Override any pipeline value: section.key=value."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -73,9 +78,10 @@ def publish_command(
         Override("rlds.variant", format_variant, "--format-variant"),
     ])
     pipe = apply_overrides(_pipeline_of(store, pipeline), overrides)
+    ex = build_executor(executor, ray_address, workers, pipe.executor)
     with progress_bar() as bar:
         on_progress = bar_progress(bar, {"publish": "publishing store episodes"})
-        report = publish(store, out_dir, pipe, fmt=fmt, append=append, executor=LocalExecutor(workers),
+        report = publish(store, out_dir, pipe, fmt=fmt, append=append, executor=ex,
                          strict=strict, progress=on_progress)
     s = {**report.summary(), "overrides": [o.to_dict() for o in overrides]}
     if as_json:

@@ -97,6 +97,9 @@ def collect_robot_command(
     max_speed: float = MAX_SPEED,
     camera_latency: float = typer.Option(0.08, help="Camera latency model (s)."),
     port: int = PORT,
+    terminal: bool = typer.Option(True, "--terminal/--no-terminal",
+                                  help="Read console commands from this terminal (web teleop); with --no-terminal "
+                                  "the session ends on the page's quit, --duration or Ctrl-C."),
     duration: float | None = typer.Option(None, help="Stop after this many seconds (default: until /quit or q)."),
     seed: int | None = typer.Option(None),
 ) -> None:
@@ -106,6 +109,8 @@ def collect_robot_command(
 
     if teleop not in ("web", "keyboard"):
         raise UsageError("--teleop must be web or keyboard")  # one unwrapped line, like every usage error
+    if teleop == "keyboard" and not terminal:
+        raise UsageError("--teleop keyboard reads its keys from this terminal: drop --no-terminal or use --teleop web")
     spec = _spec(robot, camera, "teleop", rate, "", False, max_speed, camera_latency, "none", seed, None, None, "cpu")
     spec.teleop_speed_m_s = speed
     source = TeleopInput()
@@ -126,8 +131,8 @@ def collect_robot_command(
         console.print("WASD/arrows drive, p = new prompt, ! = e-stop, q = quit", highlight=False)
         threading.Thread(target=keyboard_loop, args=(source, on_key), daemon=True).start()
 
-    result = run_session(spec, record_dir=out_dir, operator_name=operator, web_port=port, terminal=teleop == "web",
-                         duration_s=duration, teleop=source, prompts=True,
+    result = run_session(spec, record_dir=out_dir, operator_name=operator, web_port=port,
+                         terminal=terminal and teleop == "web", duration_s=duration, teleop=source, prompts=True,
                          say=_say,
                          on_started=keys if teleop == "keyboard" else None)
     _summary(result)

@@ -26,7 +26,7 @@ from .overrides import (
     parse_set_option,
 )
 
-__all__ = ["AnnotateConfig", "CameraConfig", "FrameTimesConfig", "InputsConfig", "LabelsConfig",
+__all__ = ["AnnotateConfig", "CameraConfig", "ExecutorConfig", "FrameTimesConfig", "InputsConfig", "LabelsConfig",
            "LatencyEstimationConfig", "OutputConfig", "Override", "Pipeline", "PublishConfig", "RldsConfig",
            "RldsImportConfig", "RobotLogConfig", "SyncConfig", "apply_overrides", "bundled_pipeline_dir",
            "bundled_pipelines", "describe_overrides", "gather_overrides", "load_pipeline", "load_toml_dataclass",
@@ -223,6 +223,22 @@ class AnnotateConfig:
 
 
 @dataclass
+class ExecutorConfig:
+    """Where the per-episode work runs (docs/scale.md): `local` processes or a `ray` cluster. It says
+    how, never what: the output is the same bytes either way, so this section is left out of
+    `Pipeline.to_dict` (every fingerprint, and the pipeline a store records). The command line's
+    --executor, --ray-address and --workers win over it."""
+
+    kind: Literal["local", "ray"] = "local"
+    ray_address: str = ""  # "" = a running cluster if there is one, else a Ray instance started here
+    workers: int = 0  # 0 = the command's default (1); local: processes; a Ray started here: its CPUs
+
+    def __post_init__(self) -> None:
+        if self.workers < 0:
+            raise UsageError(f"executor.workers = {self.workers}: must be >= 0 (0: the command's default)")
+
+
+@dataclass
 class Pipeline:
     name: str = "custom"
     robot_type: str = "xarm6"
@@ -237,9 +253,13 @@ class Pipeline:
     rlds_import: RldsImportConfig = field(default_factory=RldsImportConfig)
     inputs: InputsConfig = field(default_factory=InputsConfig)
     annotate: AnnotateConfig = field(default_factory=AnnotateConfig)
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """What the pipeline makes (fingerprinted, recorded in stores): every section but `executor`."""
+        d = dataclasses.asdict(self)
+        del d["executor"]
+        return d
 
     @property
     def control_period_ns(self) -> int:

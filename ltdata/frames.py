@@ -88,8 +88,7 @@ def _iter_video(source: FrameSource, pts: np.ndarray, wanted: np.ndarray, resize
         raise RejectError(STAGE, str(path), "", Reason.CORRUPT_CONTAINER, f"cannot open: {exc}") from None
     by_pts = {int(p): i for i, p in enumerate(pts)}
     try:
-        stream = container.streams.video[source.stream]
-        stream.thread_type = "AUTO"
+        stream = video.decode_threads(container.streams.video[source.stream])
         k, last = 0, -1  # next position in `wanted`; frame index of the last decoded frame
         while k < wanted.size:
             if wanted[k] - last > seek_gap:

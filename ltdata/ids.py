@@ -16,7 +16,7 @@ from .errors import LtdataError
 
 MAX_ID_LENGTH = 128
 ID_ALPHABET = "A-Z a-z 0-9 . _ -"
-_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,%d}" % (MAX_ID_LENGTH - 1))
+_ID_RE = re.compile(rf"[A-Za-z0-9][A-Za-z0-9._-]{{0,{MAX_ID_LENGTH - 1}}}")
 
 
 def id_problem(value: object) -> str | None:

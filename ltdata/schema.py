@@ -98,7 +98,8 @@ RLDS_IS_FIRST = "is_first"
 RLDS_IS_LAST = "is_last"
 RLDS_IS_TERMINAL = "is_terminal"
 RLDS_EPISODE_METADATA = "episode_metadata"
-RLDS_EPISODE_ID = "episode_id"  # top-level in the public Language-Table datasets and ours (also in our episode_metadata)
+# top-level in the public Language-Table datasets and ours (also in our episode_metadata)
+RLDS_EPISODE_ID = "episode_id"
 RLDS_METADATA_EPISODE_ID = "episode_metadata/episode_id"
 
 
@@ -132,7 +133,7 @@ class Stage(enum.StrEnum):
     ANNOTATE = "annotate"
 
 
-class Reason(str, enum.Enum):
+class Reason(enum.StrEnum):
     """Reject reason codes, shared by every stage."""
 
     # files and containers

@@ -58,7 +58,8 @@ def union_steps(segments: pa.Table) -> int:
     """Steps covered by at least one segment (each step once)."""
     if segments.num_rows == 0:
         return 0
-    groups = pc.binary_join_element_wise(segments.column("episode_id"), pc.cast(segments.column("run"), pa.string()), "/")
+    groups = pc.binary_join_element_wise(segments.column("episode_id"), pc.cast(segments.column("run"), pa.string()),
+                                         "/")
     code = groups.combine_chunks().dictionary_encode().indices.to_numpy()
     s = segments.column("first_step").to_numpy()
     e = segments.column("last_step").to_numpy()

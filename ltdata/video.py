@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 # and FFmpegError (module __getattr__)
-__all__ = ["add_video_stream", "encode", "flush", "open_input", "open_output", "pyav", "rgb_frame", "write_rgb_video"]
+__all__ = ["add_video_stream", "decode_threads", "encode", "flush", "open_input", "open_output", "pyav", "rgb_frame",
+           "write_rgb_video"]
 
 
 def pyav() -> ModuleType:
@@ -44,6 +45,19 @@ def open_input(path: str | Path) -> Any:
     av = pyav()
     av.logging.set_level(None)
     return av.open(str(path))
+
+
+def decode_threads(stream: Any) -> Any:
+    """Let FFmpeg decode `stream` with frame threads, as many as the running task may use (its executor's
+    share or reservation, `executor.task_cpus`), or FFmpeg's own choice outside a worker. Decoded pixels do
+    not depend on the thread count; a 1-CPU task that decodes on every core would only steal its neighbours'."""
+    from .executor.base import task_cpus
+
+    cpus = task_cpus()
+    stream.thread_type = "AUTO"
+    if cpus is not None:
+        stream.thread_count = max(1, int(cpus))
+    return stream
 
 
 def open_output(path: str | Path, *, format: str | None = None, options: dict[str, str] | None = None) -> Any:

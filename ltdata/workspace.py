@@ -1,7 +1,8 @@
 """The Language-Table board and workspace (metres, robot base frame). One place for these numbers:
 the simulator, the synthetic data and the robot runner's safety clamp all read them here."""
 
-# Commanded effector targets are clipped to this box (FACTS.md section 3).
+# Commanded effector targets are clipped to this box (X_MIN..X_MAX, Y_MIN..Y_MAX in the public environment's
+# language_table/environments/constants.py, google-research/language-table).
 TARGET_X = (0.15, 0.6)
 TARGET_Y = (-0.3048, 0.3048)
 # The visual board: 0.4572 m (x) by 0.6096 m (y), centred at (0.35, 0).

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -51,3 +52,50 @@ def make_episode(tmp_path):
         return root / episode_id, truth
 
     return make
+
+
+# ---------------------------------------------------------------------------- ingested stores
+# Module-scoped: every test module that asks gets its own, built once (tests copy them before editing).
+
+
+@pytest.fixture(scope="module")
+def base_store(raw_corpus, tmp_path_factory) -> Path:
+    """`raw_corpus` ingested with `small_pipeline()`. Read-only: `store_dir` copies it."""
+    from ltdata.stages.ingest import ingest
+
+    raw, _ = raw_corpus
+    out = tmp_path_factory.mktemp("labels_store") / "store"
+    ingest(raw, out, small_pipeline(), qa_plots=False)
+    return out
+
+
+@pytest.fixture
+def store_dir(base_store, tmp_path) -> Path:
+    """A copy of `base_store` to edit."""
+    dst = tmp_path / "store"
+    shutil.copytree(base_store, dst)
+    return dst
+
+
+KEPT = ("keep1", "keep2")  # the episodes of `seed_store`
+
+
+@pytest.fixture(scope="module")
+def seed_store(tmp_path_factory) -> Path:
+    """A store holding two good episodes (`KEPT`), for the hostile-input ingest tests. Read-only:
+    `store` copies it."""
+    from ltdata.stages.ingest import ingest
+
+    root = tmp_path_factory.mktemp("seed")
+    for i, eid in enumerate(KEPT):
+        write_synthetic_episode(root / "raw", SyntheticSpec(episode_id=eid, duration_s=3.0, seed=20 + i))
+    ingest(root / "raw", root / "store", small_pipeline(), qa_plots=False)
+    return root / "store"
+
+
+@pytest.fixture
+def store(seed_store, tmp_path) -> Path:
+    """A copy of `seed_store` to ingest into (modules with a `store` of their own override this one)."""
+    dst = tmp_path / "store"
+    shutil.copytree(seed_store, dst)
+    return dst

@@ -1,38 +1,14 @@
-"""Shared by the hostile-input ingest tests: a store already holding two episodes, and file hashes
-that show those episodes untouched."""
+"""Shared by the hostile-input ingest tests: file hashes that show the episodes of their store
+(`seed_store` / `store` in conftest.py: two episodes, `KEPT`) untouched."""
 
 from __future__ import annotations
 
 import hashlib
 import os
-import shutil
 
-import pytest
-
-from ltdata.sources.synthetic import SyntheticSpec, write_synthetic_episode
-from ltdata.stages.ingest import ingest
 from ltdata.store import Store
 
-from .conftest import small_pipeline
-
-KEPT = ("keep1", "keep2")
-
-
-@pytest.fixture(scope="module")
-def seed_store(tmp_path_factory):
-    """A store holding two good episodes (read-only: `store` copies it)."""
-    root = tmp_path_factory.mktemp("seed")
-    for i, eid in enumerate(KEPT):
-        write_synthetic_episode(root / "raw", SyntheticSpec(episode_id=eid, duration_s=3.0, seed=20 + i))
-    ingest(root / "raw", root / "store", small_pipeline(), qa_plots=False)
-    return root / "store"
-
-
-@pytest.fixture
-def store(seed_store, tmp_path):
-    dst = tmp_path / "store"
-    shutil.copytree(seed_store, dst)
-    return dst
+from .conftest import KEPT
 
 
 def tree_digest(root):

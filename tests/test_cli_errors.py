@@ -3,6 +3,7 @@ named with its pip line, and quiet third-party imports."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -19,6 +20,14 @@ runner = CliRunner()
 
 def _one_error_line(output: str) -> bool:
     return output.count("error:") == 1 and "Traceback" not in output
+
+
+def _uninstall(monkeypatch, module: str) -> None:
+    """Make `module`'s package look not installed for one test: the package and every submodule an earlier
+    test imported (`import a.b` finds a cached `a.b` even when `a` is None in sys.modules)."""
+    top = module.split(".")[0]
+    for name in [top, *(n for n in list(sys.modules) if n.startswith(top + "."))]:
+        monkeypatch.setitem(sys.modules, name, None)
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +135,7 @@ def test_validate_failures_exit_1_with_their_own_summary_line(tmp_path):
     ("tensorflow_datasets", ["ingest", "--from", "rlds", "R", "--out", "S"], "rlds"),
 ])
 def test_a_missing_extra_names_its_pip_line(monkeypatch, module, argv, extra):
-    monkeypatch.setitem(sys.modules, module, None)  # `import module` now fails as if it were not installed
+    _uninstall(monkeypatch, module)  # `import module` now fails as if it were not installed
     result = runner.invoke(app, argv)
     assert result.exit_code == 2, result.output
     assert f'install it with pip install ".[{extra}]"' in result.output and f"needs {module}" in result.output
@@ -136,7 +145,7 @@ def test_a_missing_extra_names_its_pip_line(monkeypatch, module, argv, extra):
 @pytest.mark.parametrize("module,extra", [("lerobot.datasets.lerobot_dataset", "lerobot"), ("mcap", "mcap"),
                                           ("xarm.wrapper", "robot"), ("torch", "train")])
 def test_library_entry_points_raise_a_missing_extra_error(monkeypatch, module, extra):
-    monkeypatch.setitem(sys.modules, module.split(".")[0], None)
+    _uninstall(monkeypatch, module)
     with pytest.raises(MissingExtraError, match=rf'pip install "\.\[{extra}\]"') as info:
         require_extra(module, extra, "this")
     assert isinstance(info.value, ImportError)  # code that probes with `except ImportError` still works
@@ -145,7 +154,9 @@ def test_library_entry_points_raise_a_missing_extra_error(monkeypatch, module, e
 def test_the_xarm_robot_says_how_to_install_its_sdk(monkeypatch):
     from ltdata.robot.xarm import _sdk_factory
 
-    monkeypatch.setitem(sys.modules, "xarm", None)
+    with contextlib.suppress(ImportError):
+        import xarm.wrapper  # noqa: F401  (cached, as a robot test run earlier leaves it: order must not matter)
+    _uninstall(monkeypatch, "xarm.wrapper")
     with pytest.raises(MissingExtraError, match=r'--robot xarm:IP: needs xarm.*pip install "\.\[robot\]"'):
         _sdk_factory("192.0.2.1")
 
@@ -163,11 +174,37 @@ def test_the_simulator_imports_pybullet_without_its_build_banner():
 def test_tensorflow_logs_are_quiet_unless_the_user_chose(monkeypatch):
     import logging
 
-    monkeypatch.delenv("TF_CPP_MIN_LOG_LEVEL", raising=False)
-    monkeypatch.setattr(logging.getLogger("absl"), "level", logging.NOTSET)
+    monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "")  # recorded first, so what quiet_tensorflow sets is undone after
+    monkeypatch.delenv("TF_CPP_MIN_LOG_LEVEL")
+    for name in ("absl", "tensorflow"):
+        monkeypatch.setattr(logging.getLogger(name), "level", logging.NOTSET)
     quiet_tensorflow()
     assert os.environ["TF_CPP_MIN_LOG_LEVEL"] == "2" and logging.getLogger("absl").level == logging.WARNING
     monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
     monkeypatch.setattr(logging.getLogger("absl"), "level", logging.DEBUG)
     quiet_tensorflow()
     assert os.environ["TF_CPP_MIN_LOG_LEVEL"] == "0" and logging.getLogger("absl").level == logging.DEBUG
+
+
+# ---------------------------------------------------------------------------- conventions: stdout, no wrapped errors
+
+def test_version_and_pipelines_print_to_stdout():
+    from ltdata import __version__
+
+    result = runner.invoke(app, ["--version"])
+    assert result.exit_code == 0 and result.stdout == f"ltdata {__version__}\n" and result.stderr == ""
+    result = runner.invoke(app, ["pipelines"])
+    assert result.exit_code == 0 and result.stderr == "", result.output
+    assert {line.split()[0] for line in result.stdout.splitlines()} >= {"language_table_real", "language_table_sim"}
+
+
+@pytest.mark.parametrize("columns", ["40", "200"])
+def test_an_error_longer_than_the_terminal_is_one_unbroken_line(tmp_path, columns):
+    """A real process at the width a user has: Rich reads COLUMNS when it starts (CliRunner cannot show this)."""
+    store = tmp_path / ("a_store_path_long_enough_to_pass_any_terminal_width_" * 2) / "store"
+    env = {**os.environ, "COLUMNS": columns, "TERM": "xterm-256color"}
+    proc = subprocess.run([sys.executable, "-m", "ltdata_cli.main", "stats", str(store)], capture_output=True,
+                          text=True, timeout=25, env=env, cwd=tmp_path)
+    assert proc.returncode == 3, proc.stderr
+    (line,) = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert line.startswith("error: ") and str(store) in line and len(line) > 120, proc.stderr

@@ -134,15 +134,19 @@ def test_the_issue_cases(build):
     assert build("relabel-join", "--set", "labels.lowercase=true").labels.lowercase is True
 
 
+INGEST = ["ingest", "RAW", "--out", "S"]
+PUBLISH = ["publish", "STORE", "--out", "D", "-p", "language_table_real"]
+
+
 @pytest.mark.parametrize("argv,needle", [
-    (["ingest", "RAW", "--out", "S", "--set", "sync.control_rate_hz=fast"], "sync.control_rate_hz (from --set): expected a number"),
-    (["ingest", "RAW", "--out", "S", "--control-rate", "0"], "sync.control_rate_hz (from --control-rate): 0.0 is out of range"),
-    (["ingest", "RAW", "--out", "S", "--camera-latency", "80ms"], "write the latency in seconds (e.g. 0.08) or auto"),
-    (["ingest", "RAW", "--out", "S", "--frame-choice", "middle"], "sync.frame_choice (from --frame-choice): 'middle' is not one of"),
-    (["ingest", "RAW", "--out", "S", "--set", "sync.bogus=1"], "sync.bogus (from --set): unknown key 'bogus'"),
-    (["ingest", "RAW", "--out", "S", "--set", "sync"], "expected KEY=VALUE"),
-    (["publish", "STORE", "--out", "D", "-p", "language_table_real", "--set", "publish.codec=vp9"], "'vp9' is not one of"),
-    (["publish", "STORE", "--out", "D", "-p", "language_table_real", "--validation-share", "1.5"], "must be >= 0 and <= 1"),
+    ([*INGEST, "--set", "sync.control_rate_hz=fast"], "sync.control_rate_hz (from --set): expected a number"),
+    ([*INGEST, "--control-rate", "0"], "sync.control_rate_hz (from --control-rate): 0.0 is out of range"),
+    ([*INGEST, "--camera-latency", "80ms"], "write the latency in seconds (e.g. 0.08) or auto"),
+    ([*INGEST, "--frame-choice", "middle"], "sync.frame_choice (from --frame-choice): 'middle' is not one of"),
+    ([*INGEST, "--set", "sync.bogus=1"], "sync.bogus (from --set): unknown key 'bogus'"),
+    ([*INGEST, "--set", "sync"], "expected KEY=VALUE"),
+    ([*PUBLISH, "--set", "publish.codec=vp9"], "'vp9' is not one of"),
+    ([*PUBLISH, "--validation-share", "1.5"], "must be >= 0 and <= 1"),
     (["train", "--dataset", "D", "--set", "lr=-1"], "lr (from --set): -1.0 is out of range: must be > 0"),
     (["train", "--dataset", "D", "--set", "model.nope=1"], "model.nope (from --set): unknown key 'nope'"),
     (["train", "--dataset", "D", "--batch-size", "0"], "batch_size (from --batch-size): 0 is out of range"),
@@ -156,7 +160,8 @@ def test_bad_overrides_are_one_clear_line_exit_2(argv, needle):
 
 def test_relabel_join_refuses_settings_it_would_ignore(build, tmp_path):
     store = tmp_path / "store"
-    result = runner.invoke(app, ["relabel-join", str(store), str(tmp_path / "l.csv"), "--set", "sync.control_rate_hz=2"])
+    result = runner.invoke(app, ["relabel-join", str(store), str(tmp_path / "l.csv"), "--set",
+                                 "sync.control_rate_hz=2"])
     assert result.exit_code == 2 and "relabel-join reads only labels.* settings" in result.output
 
 

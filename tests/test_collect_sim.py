@@ -55,7 +55,8 @@ def test_raw_log_camera_and_labels_follow_the_spec(collected):
     assert [e.name for e in eps] == [eid for eid, _ in CFG.episode_plan()]
     for ep in eps:
         manifest = json.loads((ep / "manifest.json").read_text())
-        assert manifest["format"] == "ltdata-raw" and manifest["prompts"] and manifest["extra"]["generator"] == "ltdata.sim.collect"
+        assert manifest["format"] == "ltdata-raw" and manifest["prompts"]
+        assert manifest["extra"]["generator"] == "ltdata.sim.collect"
         truth = CollectTruth.load(ep)
         log = pq.read_table(ep / "robot.parquet")
         t = log.column("time").to_numpy()
@@ -81,12 +82,14 @@ def test_raw_log_camera_and_labels_follow_the_spec(collected):
         for lab in truth.labels:
             assert 0 <= lab["start_frame"] < lab["end_frame"] < truth.capture_ns.size
             if lab["horizon"] == "medium":
-                assert len(lab["conditions"]) in (2, 3) and " then " in lab["clean_instruction"] or " and " in lab["clean_instruction"]
+                text = lab["clean_instruction"]
+                assert len(lab["conditions"]) in (2, 3) and (" then " in text or " and " in text)
             assert (lab["instruction"] != lab["clean_instruction"]) == lab["noisy"]
 
 
 def _own_estimates(store: Store) -> dict[str, float]:
-    return {p.stem: json.loads(p.read_text())["cameras"]["rgb"]["latency_s"] for p in (store.root / "latency").glob("*.json")}
+    return {p.stem: json.loads(p.read_text())["cameras"]["rgb"]["latency_s"]
+            for p in (store.root / "latency").glob("*.json")}
 
 
 def test_latency_auto_estimates_are_near_the_truth(ingested_auto):
@@ -127,7 +130,8 @@ def test_success_flags_agree_with_family_rules(collected):
         truth = CollectTruth.load(ep)
         a, n = success_agreement(truth)
         agree, total = agree + a, total + n
-        flipped = replace(truth, meta={**truth.meta, "labels": [{**lab, "success": not lab["success"]} for lab in truth.labels]})
+        flipped = replace(truth, meta={**truth.meta,
+                                       "labels": [{**lab, "success": not lab["success"]} for lab in truth.labels]})
         assert success_agreement(flipped)[0] == n - a  # the check does look at the flags
     assert total >= 10 and agree / total >= 0.95
 
@@ -154,10 +158,11 @@ def test_deterministic_across_workers_and_resumed(tmp_path):
     collect(tmp_path / "a", cfg)
     collect(tmp_path / "b", cfg, executor=LocalExecutor(2))
     names = ["manifest.json", "robot.parquet", "rgb.mp4", "rgb.frames.parquet", "truth.json"]
+    a, b = tmp_path / "a", tmp_path / "b"
     for eid, _ in cfg.episode_plan():
         for name in names:
-            assert (tmp_path / "a" / RAW_DIR / eid / name).read_bytes() == (tmp_path / "b" / RAW_DIR / eid / name).read_bytes(), name
-        assert (tmp_path / "a" / LABELS_DIR / f"{eid}.csv").read_bytes() == (tmp_path / "b" / LABELS_DIR / f"{eid}.csv").read_bytes()
+            assert (a / RAW_DIR / eid / name).read_bytes() == (b / RAW_DIR / eid / name).read_bytes(), name
+        assert (a / LABELS_DIR / f"{eid}.csv").read_bytes() == (b / LABELS_DIR / f"{eid}.csv").read_bytes()
     again = collect(tmp_path / "a", cfg)
     assert all(e.resumed for e in again.episodes)
     other = collect(tmp_path / "a", replace(cfg, latency_s=0.1))  # a changed setting redoes the episodes
@@ -185,8 +190,8 @@ def test_cli_collect_sim_and_robot_dispatch(tmp_path):
     from ltdata_cli.main import app
 
     runner = CliRunner()
-    res = runner.invoke(app, ["collect", "--sim", "--out", str(tmp_path / "c"), "--minutes", "0.04", "--size", "640x360",
-                              "--labels", "4", "--json"])
+    res = runner.invoke(app, ["collect", "--sim", "--out", str(tmp_path / "c"), "--minutes", "0.04",
+                              "--size", "640x360", "--labels", "4", "--json"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)
     assert summary["episodes"] == 1 and summary["frames"] > 50

@@ -17,7 +17,8 @@ runner = CliRunner()
 def test_bundled_pipelines_load():
     assert {"language_table_real", "language_table_sim"} <= set(bundled_pipelines())
     real = load_pipeline("language_table_real")
-    assert (real.robot_log.rate_hz, real.camera.rate_hz, real.camera.width, real.camera.height) == (100.0, 30.0, 640, 360)
+    assert (real.robot_log.rate_hz, real.camera.rate_hz) == (100.0, 30.0)
+    assert (real.camera.width, real.camera.height) == (640, 360)
     assert (real.sync.control_rate_hz, real.output.image_width, real.output.image_height) == (5.0, 320, 180)
     assert real.camera_latency() == pytest.approx(0.08)
     assert load_pipeline("language_table_sim").sync.control_rate_hz == 10.0
@@ -39,7 +40,8 @@ def test_unknown_keys_are_errors(tmp_path):
 
 
 def test_overrides():
-    pipe = apply_overrides(load_pipeline("language_table_real"), parse_set_option(["sync.control_rate_hz=10", "camera.latency=auto"]))
+    pipe = apply_overrides(load_pipeline("language_table_real"),
+                           parse_set_option(["sync.control_rate_hz=10", "camera.latency=auto"]))
     assert pipe.sync.control_rate_hz == 10.0 and pipe.camera_latency() is None
     with pytest.raises(LtdataError, match="unknown key"):
         apply_overrides(pipe, {"sync.nope": 1})

@@ -1,20 +1,29 @@
 """The one worker pool (ltdata/executor/local.py): ordered results with a bounded look-ahead, lazy input,
-a lost worker reported for its item, and the start method."""
+a lost worker reported for its item, the start method, and the share of the cores a worker's task is told."""
 
 from __future__ import annotations
 
 import os
 import time
+from pathlib import Path
 
 import pytest
 
 from ltdata.errors import LtdataError
-from ltdata.executor import LocalExecutor, WorkerLost, fork_if_available
+from ltdata.executor import LocalExecutor, WorkerLost, fork_if_available, task_cpus
+from ltdata.stages.ingest import ingest
+from ltdata.stages.publish import publish
+
+from .conftest import small_pipeline
 
 
 def _square_slowly(x: int) -> int:
     time.sleep(0.02 * (x % 3))  # finishing out of order
     return x * x
+
+
+def _cpus_told(x: int) -> float | None:
+    return task_cpus()
 
 
 def _die_on_3(x: int) -> int:
@@ -54,3 +63,43 @@ def test_a_lost_worker_is_reported_for_its_item_in_its_place():
 def test_an_unknown_start_method_is_a_clear_error():
     with pytest.raises(LtdataError, match="start method 'teleport'"):
         LocalExecutor(2, start_method="teleport")
+
+
+def test_only_a_task_in_a_worker_process_is_told_its_share_of_the_cores():
+    assert list(LocalExecutor(1).map_unordered(_cpus_told, range(3))) == [None] * 3  # the caller's own process
+    share = max(1, (os.cpu_count() or 1) // 3)
+    told = list(LocalExecutor(3, start_method=fork_if_available()).map_unordered(_cpus_told, range(4)))
+    assert told == [share] * 4
+    assert task_cpus() is None  # and the caller never is
+
+
+class _Recording(LocalExecutor):
+    """One in-process worker that notes what the stage asked of it, in order (the paths it asked to be
+    checked, then each fan-out)."""
+
+    def __init__(self):
+        super().__init__(1)
+        self.calls: list[tuple] = []
+
+    def check_paths(self, readable=(), writable=()):
+        self.calls.append(("check", [Path(p) for p in readable], [Path(p) for p in writable]))
+
+    def map_unordered(self, fn, items, **kw):
+        self.calls.append(("map", fn.__name__))
+        yield from super().map_unordered(fn, items, **kw)
+
+    def map_ordered(self, fn, items, **kw):
+        self.calls.append(("map", fn.__name__))
+        yield from super().map_ordered(fn, items, **kw)
+
+
+def test_stages_have_their_paths_checked_before_any_fan_out(raw_corpus, tmp_path):
+    raw, _ = raw_corpus
+    ex = _Recording()
+    ingest(raw, tmp_path / "store", small_pipeline(), executor=ex, qa_plots=False)
+    assert ex.calls[0] == ("check", [raw.resolve()], [tmp_path / "store"])
+    assert [c[0] for c in ex.calls[1:]] == ["map"] and ex.calls[1][1] == "sync_episode"
+    ex.calls.clear()
+    publish(tmp_path / "store", tmp_path / "ds", small_pipeline(**{"publish.layout": "collect"}), executor=ex)
+    assert ex.calls == [("check", [(tmp_path / "store").resolve()], [(tmp_path / "ds").resolve()]),
+                        ("map", "publish_source")]

@@ -1,5 +1,5 @@
 """The Ray executor on a real local Ray instance (one for the whole session): the same bytes as the
-local executor with one worker for ingest, publish (both formats) and collect, a worker killed
+local executor with one worker for ingest, publish (both formats), collect and eval, a worker killed
 mid-task, worker-side rejects in the report, and paths a worker cannot see refused up front."""
 
 from __future__ import annotations
@@ -12,9 +12,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from ltdata_cli.main import app
+from typer.testing import CliRunner
 
 from ltdata.errors import InputError
-from ltdata.executor import LocalExecutor
+from ltdata.executor import LocalExecutor, TaskResources, task_cpus, task_resources
 from ltdata.executor.ray import KillOnce, RayExecutor
 from ltdata.formats import lerobot as lerobot_fmt
 from ltdata.sim.collect import CollectConfig, collect
@@ -51,6 +53,13 @@ def _square(x: int) -> int:
     return x * x
 
 
+@task_resources(num_cpus=1, memory_mb=64)
+def _reserved(_: int) -> tuple[dict, float | None]:
+    import ray
+
+    return ray.get_runtime_context().get_assigned_resources(), task_cpus()
+
+
 def _fail_on_three(x: int) -> int:
     if x == 3:
         raise ValueError("three is refused")
@@ -66,6 +75,17 @@ def test_ordered_map_bounds_its_look_ahead_and_keeps_order(ray_executor):
         assert len(taken) <= len(out) + 3  # never more than 3 handed out past what was yielded
     assert out == [i * i for i in range(12)]
     assert sorted(ray_executor.map_unordered(_square, range(7))) == [i * i for i in range(7)]
+
+
+def test_a_task_reserves_what_its_stage_declares_and_is_told_its_cpus(ray_executor):
+    [(assigned, told)] = list(ray_executor.map_unordered(_reserved, [0]))
+    assert assigned.get("CPU") == 1 and assigned.get("memory") == 64 * 2**20 and told == 1
+    from ltdata.sim.evaluate import run_episode
+    from ltdata.stages.ingest import sync_episode
+    from ltdata.stages.publish_worker import publish_source
+
+    assert publish_source.ltdata_resources == TaskResources(1, 2048)  # encode: more than ingest's table work
+    assert sync_episode.ltdata_resources == run_episode.ltdata_resources == TaskResources(1, 1024)
 
 
 def test_a_task_that_raises_is_not_retried_and_raises_its_own_error(ray_executor):
@@ -141,6 +161,18 @@ def test_collect_on_ray_is_byte_identical(ray_executor, tmp_path):
     local, on_ray = _digest(tmp_path / "local", ("reports",)), _digest(tmp_path / "ray", ("reports",))
     assert on_ray == local and len(local) >= 5
     assert not list(itertools.islice((p for p in (tmp_path / "ray").rglob(".*")), 1))  # no work files left
+
+
+def test_eval_on_ray_through_the_cli_reports_what_one_local_worker_does(ray_executor, tmp_path):
+    """`ltdata eval --executor ray` joins the session's Ray instance; every episode's numbers are the same."""
+    argv = ["eval", "--policy", "random", "--families", "block2block,point2block", "--episodes", "1",
+            "--max-steps", "4"]
+    runs = {kind: CliRunner().invoke(app, [*argv, "--executor", kind, "--out", str(tmp_path / f"{kind}.json")])
+            for kind in ("local", "ray")}
+    assert all(r.exit_code == 0 for r in runs.values()), {k: r.output for k, r in runs.items()}
+    local, on_ray = (json.loads((tmp_path / f"{kind}.json").read_text()) for kind in ("local", "ray"))
+    assert on_ray == local and len(local["episodes"]) == 2
+    assert all(e["path_length"] > 0 and e["steps"] == 4 for e in local["episodes"])
 
 
 def test_to_ray_dataset_reads_steps_and_frames(ray_executor, collect_store, tmp_path):

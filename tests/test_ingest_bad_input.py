@@ -27,6 +27,11 @@ def _set_col(table, name, values):
     return table.set_column(table.column_names.index(name), name, pa.array(values))
 
 
+def _set_times(table, change):
+    """The log with its `time` column replaced by change(times)."""
+    return _set_col(table, "time", change(table["time"].to_numpy()))
+
+
 def _ingest_one_bad(make_episode, tmp_path, corrupt):
     """A batch of one good and one corrupted episode: the good one lands, the bad one is a reject."""
     good, _ = make_episode("good")
@@ -44,8 +49,10 @@ def _ingest_one_bad(make_episode, tmp_path, corrupt):
 CASES = {
     "missing_video": (lambda d: (d / "main.mp4").unlink(), "missing_file", "main.mp4"),
     "missing_log": (lambda d: (d / "robot.parquet").unlink(), "missing_file", "robot.parquet"),
-    "unreadable_log": (lambda d: (d / "robot.parquet").write_bytes(b"not parquet at all"), "unreadable", "robot.parquet"),
-    "truncated_video": (lambda d: (d / "main.mp4").write_bytes((d / "main.mp4").read_bytes()[:3000]), "corrupt_container", "main.mp4"),
+    "unreadable_log": (lambda d: (d / "robot.parquet").write_bytes(b"not parquet at all"), "unreadable",
+                       "robot.parquet"),
+    "truncated_video": (lambda d: (d / "main.mp4").write_bytes((d / "main.mp4").read_bytes()[:3000]),
+                        "corrupt_container", "main.mp4"),
     "garbage_video": (lambda d: (d / "main.mp4").write_bytes(b"\x00" * 5000), "corrupt_container", "main.mp4"),
     "sidecar_count": (
         lambda d: pq.write_table(pq.read_table(d / "main.frames.parquet").slice(0, 10), d / "main.frames.parquet"),
@@ -53,14 +60,15 @@ CASES = {
     ),
     # more rows out of order than robot_log.max_unordered_share (a stray row is dropped, see test_ingest_clock_times.py)
     "duplicate_time": (
-        lambda d: _rewrite_log(d, lambda t: _set_col(t, "time", np.r_[t["time"].to_numpy()[:5], np.repeat(t["time"].to_numpy()[4], 20), t["time"].to_numpy()[25:]])),
+        lambda d: _rewrite_log(d, lambda t: _set_times(t, lambda x: np.r_[x[:5], np.repeat(x[4], 20), x[25:]])),
         "duplicate_time", "robot.parquet",
     ),
     "non_monotonic": (
-        lambda d: _rewrite_log(d, lambda t: _set_col(t, "time", np.r_[t["time"].to_numpy()[:50], t["time"].to_numpy()[50:100][::-1], t["time"].to_numpy()[100:]])),
+        lambda d: _rewrite_log(d, lambda t: _set_times(t, lambda x: np.r_[x[:50], x[50:100][::-1], x[100:]])),
         "non_monotonic_time", "robot.parquet",
     ),
-    "missing_column": (lambda d: _rewrite_log(d, lambda t: t.drop_columns(["target_y"])), "missing_column", "robot.parquet"),
+    "missing_column": (lambda d: _rewrite_log(d, lambda t: t.drop_columns(["target_y"])), "missing_column",
+                       "robot.parquet"),
     "implausible_unit": (
         lambda d: (
             _rewrite_log(d, lambda t: _set_col(t, "time", t["time"].to_numpy() // 7_000_000)),

@@ -112,7 +112,8 @@ def test_time_unit_auto_picks_the_unit(unit, scale, make_episode, tmp_path):
     t = pq.read_table(ep / "robot.parquet")
     pq.write_table(t.set_column(0, "time", pa.array(t["time"].to_numpy() * scale)), ep / "robot.parquet")
     f = pq.read_table(ep / "main.frames.parquet")
-    pq.write_table(pa.table({"receive_time": pa.array(f["receive_time"].to_numpy() * scale)}), ep / "main.frames.parquet")
+    pq.write_table(pa.table({"receive_time": pa.array(f["receive_time"].to_numpy() * scale)}),
+                   ep / "main.frames.parquet")
     m = _manifest(ep)
     m["time_unit"] = "auto"
     _write_manifest(ep, m)

@@ -22,7 +22,7 @@ from ltdata.stages.ingest import ingest
 from ltdata.store import Store
 
 from .conftest import small_pipeline
-from .ingest_hostile_support import assert_kept, kept_digest, seed_store, store, tree_digest  # noqa: F401 - fixtures
+from .ingest_hostile_support import assert_kept, kept_digest, tree_digest
 
 
 def set_manifest(ep, **changes):

@@ -20,7 +20,7 @@ from ltdata.stages.ingest import ingest
 from ltdata.store import Store
 
 from .conftest import small_pipeline
-from .ingest_hostile_support import KEPT, assert_kept, kept_digest, seed_store, store  # noqa: F401 - fixtures
+from .ingest_hostile_support import KEPT, assert_kept, kept_digest
 from .support.procs import alive, children
 
 

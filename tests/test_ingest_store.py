@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
 
 import numpy as np
@@ -45,7 +46,12 @@ def test_robot_log_gap_splits_runs(make_episode, tmp_path):
     report = ingest(ep.parent, tmp_path / "store", small_pipeline(), qa_plots=False)
     store = Store.open(tmp_path / "store")
     assert store.episodes()["n_runs"].to_pylist() == [2]
-    assert any(r.reason == "robot_gap" for r in report.rejects)
+    gaps = [r for r in report.rejects if r.reason == "robot_gap"]
+    assert gaps
+    for r in gaps:  # times are seconds from the episode's start, never epoch nanoseconds
+        at = [float(m) for m in re.findall(r"t=(\d+\.\d+) s", f"{r.record} {r.message}")]
+        assert len(at) == 2 and all(3.5 < a < 5.0 for a in at), str(r)
+        assert not re.search(r"\d{12,}", str(r)), str(r)
     steps = store.steps("rgap")
     t_steps = (steps["time_ns"].to_numpy() - t["time"].to_numpy()[0]) / 1e9
     # no step's state or action is interpolated across the hole
@@ -91,7 +97,8 @@ def test_resume_after_crash_and_redo_after_change(raw_corpus, tmp_path):
     assert report.resumed == 2 and report.episodes == 3
     assert store.steps("ep0001").to_pylist() == before
     # a config change redoes the work
-    changed = ingest(raw, tmp_path / "s", small_pipeline(**{"sync.control_rate_hz": 5.0, "sync.frame_choice": "nearest"}), qa_plots=False)
+    other = small_pipeline(**{"sync.control_rate_hz": 5.0, "sync.frame_choice": "nearest"})
+    changed = ingest(raw, tmp_path / "s", other, qa_plots=False)
     assert changed.resumed == 0
     # an input change redoes that episode only
     f = raw / "ep0002" / "manifest.json"

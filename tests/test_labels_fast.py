@@ -18,8 +18,6 @@ from ltdata.labels.timeline import EPISODE_TIMELINE, INDEX_FILE, load_index, tim
 from ltdata.stages.relabel_join import LABEL_SCHEMA, LABELS_FILE, merge_encoded, merge_segments, relabel_join
 from ltdata.store import SEGMENT_SCHEMA, SEGMENTS_FILE, Store
 
-from .test_labels_join import base_store, store_dir  # noqa: F401 (the ingested store fixtures)
-
 _ALPHABET = [chr(c) for c in range(128)] + ["a"] * 40 + [" "] * 30 + list("’‘“”é\u3000\u00a0\u2028\x85ﬁＰİ👉…—")
 
 
@@ -34,18 +32,20 @@ def test_batch_cleaning_is_the_rule(nfkc, lowercase):
     rng = np.random.default_rng(int(nfkc) * 2 + int(lowercase))
     texts = _random_texts(rng, 4000) + ["", " ", "'", "a'b", "  a  ", "\x00", "\x00a\x00", "a ' b", None]
     expected = [None if t is None else clean_text(t, nfkc=nfkc, lowercase=lowercase) for t in texts]
-    for arr, start in ((pa.array(texts), 0), (pa.array(texts).slice(7), 7), (pa.chunked_array([texts[:100], texts[100:]]), 0)):
+    chunked = pa.chunked_array([texts[:100], texts[100:]])
+    for arr, start in ((pa.array(texts), 0), (pa.array(texts).slice(7), 7), (chunked, 0)):
         assert clean_array(arr, nfkc=nfkc, lowercase=lowercase).to_pylist() == expected[start:]
     ascii_texts = _random_texts(rng, 4000, ascii_only=True)  # the byte-table path alone, no per-string fallback
-    assert _clean_bytes(pa.array(ascii_texts), nfkc, lowercase).to_pylist() == [clean_text(t, nfkc=nfkc, lowercase=lowercase)
-                                                                               for t in ascii_texts]
+    want = [clean_text(t, nfkc=nfkc, lowercase=lowercase) for t in ascii_texts]
+    assert _clean_bytes(pa.array(ascii_texts), nfkc, lowercase).to_pylist() == want
 
 
 def _pieces(rng: np.random.Generator, n: int) -> pa.Table:
     """Label pieces with many exact duplicates spread over files and rows."""
     return pa.table({
         "episode_id": [f"ep{int(i)}" for i in rng.integers(0, 4, n)],
-        "run": rng.integers(0, 2, n), "first_step": (fs := rng.integers(0, 3, n)), "last_step": fs + rng.integers(0, 2, n),
+        "run": rng.integers(0, 2, n), "first_step": (fs := rng.integers(0, 3, n)),
+        "last_step": fs + rng.integers(0, 2, n),
         "n_steps": np.ones(n, np.int64), "start_ns": np.zeros(n, np.int64), "end_ns": np.zeros(n, np.int64),
         "instruction_raw": [f"raw {i}" for i in range(n)], "instruction": [f"t{int(i)}" for i in rng.integers(0, 3, n)],
         "annotator": [f"a{int(i)}" for i in rng.integers(0, 3, n)], "label_id": [None] * n,
@@ -59,21 +59,24 @@ def test_merge_matches_reference_and_ignores_input_order():
     groups: dict[tuple, list[dict]] = {}
     for r in pieces.to_pylist():
         groups.setdefault((r["episode_id"], r["run"], r["first_step"], r["last_step"], r["instruction"]), []).append(r)
-    want = [(k, min(rs, key=lambda r: (r["source_file"], r["source_row"]))["instruction_raw"], len(rs)) for k, rs in sorted(groups.items())]
+    want = [(k, min(rs, key=lambda r: (r["source_file"], r["source_row"]))["instruction_raw"], len(rs))
+            for k, rs in sorted(groups.items())]
     merged = merge_segments(pieces)
     assert merged.schema.equals(SEGMENT_SCHEMA)
-    got = [((r["episode_id"], r["run"], r["first_step"], r["last_step"], r["instruction"]), r["instruction_raw"], r["count"])
-           for r in merged.to_pylist()]
+    got = [((r["episode_id"], r["run"], r["first_step"], r["last_step"], r["instruction"]), r["instruction_raw"],
+            r["count"]) for r in merged.to_pylist()]
     assert got == want
     shuffled = pieces.take(pa.array(rng.permutation(pieces.num_rows)))
     assert merge_segments(shuffled).equals(merged)
-    assert merge_encoded(pa.concat_tables([shuffled.slice(0, 1000), shuffled.slice(1000)])).cast(SEGMENT_SCHEMA).equals(merged)
+    halves = pa.concat_tables([shuffled.slice(0, 1000), shuffled.slice(1000)])
+    assert merge_encoded(halves).cast(SEGMENT_SCHEMA).equals(merged)
     assert len(set(merged.column("segment_id").to_pylist())) == merged.num_rows
     assert merge_segments(LABEL_SCHEMA.empty_table()).num_rows == 0
 
 
 def _labels(path: Path, eid: str, text: str) -> Path:
-    return write_labels(path, pa.table({"episode_id": [eid, eid], "start_s": [1.0, 2.0], "end_s": [4.0, 4.5], "instruction": [text, text + "!"]}))
+    return write_labels(path, pa.table({"episode_id": [eid, eid], "start_s": [1.0, 2.0], "end_s": [4.0, 4.5],
+                                        "instruction": [text, text + "!"]}))
 
 
 def test_written_tables_read_back_with_the_store_schemas(store_dir, tmp_path):
@@ -101,7 +104,8 @@ def test_index_is_built_from_the_timelines_ingest_wrote(store_dir, monkeypatch):
     eps = store.episodes()
     for e in eps.to_pylist():
         written = pq.read_table(store.episode_dir(e["episode_id"]) / EPISODE_TIMELINE)
-        assert written.equals(timeline_table(e["episode_id"], store.frames(e["episode_id"], e["primary_camera"]), e["fingerprint"]))
+        frames = store.frames(e["episode_id"], e["primary_camera"])
+        assert written.equals(timeline_table(e["episode_id"], frames, e["fingerprint"]))
     shutil.rmtree(store_dir / Path(INDEX_FILE).parent, ignore_errors=True)
     reference, counts, built = load_index(store, eps)
     assert built == eps.num_rows and counts.sum() == reference.num_rows

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import copy
 import json
-import shutil
 from pathlib import Path
 
 import pyarrow as pa
@@ -19,8 +18,6 @@ from ltdata.labels.synthetic import write_labels
 from ltdata.locks import LockedError, exclusive_lock
 from ltdata.stages.relabel_join import relabel_join
 from ltdata.store import Store, hash_file
-
-from .test_labels_join import base_store  # noqa: F401  (the shared ingested store fixture)
 
 # One good Label Studio task (frames 31..121 of ep0000), the shape of a real export.
 GOOD_TASK = {
@@ -49,13 +46,6 @@ def _set(task: dict, path: tuple, value) -> dict:
         node = node[key]
     node[path[-1]] = value
     return task
-
-
-@pytest.fixture
-def store_dir(base_store, tmp_path) -> Path:  # noqa: F811
-    dst = tmp_path / "store"
-    shutil.copytree(base_store, dst)
-    return dst
 
 
 @pytest.fixture

@@ -24,27 +24,12 @@ from .conftest import small_pipeline
 
 
 @pytest.fixture(scope="module")
-def base_store(raw_corpus, tmp_path_factory) -> Path:
-    raw, _ = raw_corpus
-    out = tmp_path_factory.mktemp("labels_store") / "store"
-    ingest(raw, out, small_pipeline(), qa_plots=False)
-    return out
-
-
-@pytest.fixture(scope="module")
 def gap_store(tmp_path_factory) -> Path:
     """One 10 s episode whose camera delivers nothing from 4.0 to 5.0 s: two runs."""
     root = tmp_path_factory.mktemp("gap")
     write_synthetic_episode(root / "raw", SyntheticSpec("gap", duration_s=10.0, camera_dropouts=((4.0, 5.0),), seed=3))
     ingest(root / "raw", root / "store", small_pipeline(), qa_plots=False)
     return root / "store"
-
-
-@pytest.fixture
-def store_dir(base_store, tmp_path) -> Path:
-    dst = tmp_path / "store"
-    shutil.copytree(base_store, dst)
-    return dst
 
 
 def _csv(path: Path, rows: list[dict]) -> Path:
@@ -67,7 +52,8 @@ def _reference(store: Store, eid: str, start: float, end: float, unit: str) -> l
     step = steps.column("step").to_numpy()
     period = round(1e9 / store.control_rate_hz)
     inside = (t >= cap[f0]) & (t + period <= cap[f1])
-    return [(int(r), int(step[inside & (run == r)].min()), int(step[inside & (run == r)].max())) for r in np.unique(run[inside])]
+    return [(int(r), int(step[inside & (run == r)].min()), int(step[inside & (run == r)].max()))
+            for r in np.unique(run[inside])]
 
 
 def test_matches_reference_on_random_labels(store_dir, tmp_path):
@@ -84,11 +70,12 @@ def test_matches_reference_on_random_labels(store_dir, tmp_path):
                 rows.append({"episode_id": eid, "start": s, "end": e, "unit": "s", "instruction": "go"})
             else:
                 s = int(rng.integers(0, n_frames - 10))
-                rows.append({"episode_id": eid, "start": s, "end": min(n_frames - 1, s + int(rng.integers(8, 120))), "unit": "frame",
-                             "instruction": "go"})
+                e = min(n_frames - 1, s + int(rng.integers(8, 120)))
+                rows.append({"episode_id": eid, "start": s, "end": e, "unit": "frame", "instruction": "go"})
     # exact frame times as labels: the boundary case of "the frame on screen at that time"
     vt = store.frames("ep0000", "main").column("video_time_s").to_numpy()
-    rows.append({"episode_id": "ep0000", "start": float(vt[45]), "end": float(vt[200]), "unit": "s", "instruction": "edge"})
+    rows.append({"episode_id": "ep0000", "start": float(vt[45]), "end": float(vt[200]), "unit": "s",
+                 "instruction": "edge"})
     labels = _csv(tmp_path / "l.csv", rows)
     report = relabel_join(store_dir, [labels], Pipeline(labels=LabelsConfig(min_steps=1)))
     seg = Store.open(store_dir).segments()
@@ -104,7 +91,8 @@ def test_matches_reference_on_random_labels(store_dir, tmp_path):
             assert sorted(by_row[i]) == ref, f"row {i} {row}: {by_row.get(i)} != {ref}"
     # step times agree with the steps table
     steps = store.steps("ep0000")
-    t = dict(zip(zip(steps.column("run").to_pylist(), steps.column("step").to_pylist()), steps.column("time_ns").to_pylist()))
+    keys = zip(steps.column("run").to_pylist(), steps.column("step").to_pylist())
+    t = dict(zip(keys, steps.column("time_ns").to_pylist()))
     for r in seg.filter(pa.compute.equal(seg.column("episode_id"), "ep0000")).to_pylist():
         assert r["start_ns"] == t[(r["run"], r["first_step"])] and r["end_ns"] == t[(r["run"], r["last_step"])]
         assert r["n_steps"] == r["last_step"] - r["first_step"] + 1
@@ -121,7 +109,8 @@ def test_every_reject_reason(store_dir, tmp_path):
         {"episode_id": "ep0000", "start_s": 2.0, "end_s": 2.1, "instruction": "too short"},
         {"episode_id": "ep0001", "start_s": 8.0, "end_s": float(vt_end) + 5.0, "instruction": "past the end"},
         {"episode_id": "ep0001", "start_s": -3.0, "end_s": 2.0, "instruction": "before the start"},
-        {"episode_id": "ep0001", "start_s": float(vt_end) + 0.5, "end_s": float(vt_end) + 0.9, "instruction": "after, in tolerance"},
+        {"episode_id": "ep0001", "start_s": float(vt_end) + 0.5, "end_s": float(vt_end) + 0.9,
+         "instruction": "after, in tolerance"},
     ]
     report = relabel_join(store_dir, [_csv(tmp_path / "l.csv", rows)], Pipeline(labels=LabelsConfig()))
     reasons = {int(r.record.split()[1]): r.reason for r in report.rejects}
@@ -145,21 +134,24 @@ def test_clip_within_tolerance_and_min_steps(store_dir, tmp_path):
     assert by_text[("clipped start", 0)]["first_step"] == 0
     assert by_text[("clipped end", runs[-1]["run"])]["last_step"] == runs[-1]["n_steps"] - 1
     assert [r.reason for r in report.rejects] == ["too_short"]
-    report = relabel_join(store_dir, [_csv(tmp_path / "l.csv", rows)], Pipeline(labels=LabelsConfig(min_steps=4, clip_tolerance_s=0.1)), replace=True)
+    strict = Pipeline(labels=LabelsConfig(min_steps=4, clip_tolerance_s=0.1))
+    report = relabel_join(store_dir, [_csv(tmp_path / "l.csv", rows)], strict, replace=True)
     assert sorted(r.reason for r in report.rejects) == ["outside_episode", "outside_episode", "too_short"]
 
 
 def test_overlaps_duplicates_and_many_files(store_dir, tmp_path):
+    ep0 = {"episode_id": "ep0000", "start_s": 1.0, "end_s": 6.0}
     a = _csv(tmp_path / "a.csv", [
-        {"episode_id": "ep0000", "start_s": 1.0, "end_s": 6.0, "instruction": "push the red star up", "annotator": "ann"},
-        {"episode_id": "ep0000", "start_s": 2.0, "end_s": 4.0, "instruction": "push the red star", "annotator": "ann"},  # overlaps
-        {"episode_id": "ep0000", "start_s": 1.0, "end_s": 6.0, "instruction": "push the red star up!!", "annotator": "ann"},  # dup after cleaning
+        {**ep0, "instruction": "push the red star up", "annotator": "ann"},
+        {**ep0, "start_s": 2.0, "end_s": 4.0, "instruction": "push the red star", "annotator": "ann"},  # overlaps
+        {**ep0, "instruction": "push the red star up!!", "annotator": "ann"},  # dup after cleaning
     ])
     b = write_labels(tmp_path / "b.jsonl", pa.Table.from_pylist([
-        {"episode_id": "ep0000", "start_s": 1.0, "end_s": 6.0, "instruction": "push the red star up", "annotator": "bob"},  # dup across files
+        {**ep0, "instruction": "push the red star up", "annotator": "bob"},  # dup across files
     ]))
     b2 = write_labels(tmp_path / "b2.jsonl", pa.Table.from_pylist([
-        {"episode_id": "ep0002", "start_frame": 30, "end_frame": 150, "instruction": "move the “blue cube” left", "annotator": "bob"},
+        {"episode_id": "ep0002", "start_frame": 30, "end_frame": 150, "instruction": "move the “blue cube” left",
+         "annotator": "bob"},
     ]))
     c = write_labels(tmp_path / "c.parquet", pa.Table.from_pylist([
         {"episode_id": "ep0001", "start": 2.0, "end": 5.0, "instruction": "slide staryellow down", "label_id": "x1"}]))
@@ -170,7 +162,8 @@ def test_overlaps_duplicates_and_many_files(store_dir, tmp_path):
     rows = {r["instruction"]: r for r in seg.to_pylist()}
     assert {r["count"] for r in seg.to_pylist() if r["instruction"] == "push the red star up"} == {3}
     assert report.merged_duplicates == 2 * sum(r["instruction"] == "push the red star up" for r in seg.to_pylist())
-    assert rows["push the red star up"]["source_file"] == str(a.resolve()) and rows["push the red star up"]["source_row"] == 0
+    up = rows["push the red star up"]
+    assert up["source_file"] == str(a.resolve()) and up["source_row"] == 0
     assert rows["push the red star up"]["instruction_raw"] == "push the red star up"
     def span(text):
         parts = [r for r in seg.to_pylist() if r["instruction"] == text]
@@ -200,22 +193,26 @@ def test_incremental_and_idempotent(store_dir, tmp_path):
     assert [r.reason for r in store.rejects("relabel-join")] == ["unknown_episode"]
     assert relabel_join(store_dir, [a, b], Pipeline(labels=LabelsConfig())).labels_read == 0
     assert store.segments().equals(seg) and len(store.rejects("relabel-join")) == 1
-    _csv(a, [{"episode_id": "ep0000", "start_s": 1.0, "end_s": 4.0, "instruction": "a changed"}])  # edited batch is redone
+    # an edited batch is redone
+    _csv(a, [{"episode_id": "ep0000", "start_s": 1.0, "end_s": 4.0, "instruction": "a changed"}])
     relabel_join(store_dir, [a], Pipeline(labels=LabelsConfig()))
     assert set(store.segments().column("instruction").to_pylist()) == {"a changed", "b"}
-    changed = relabel_join(store_dir, [], Pipeline(labels=LabelsConfig(lowercase=True)))  # new options: every recorded file again
+    # new options: every recorded file again
+    changed = relabel_join(store_dir, [], Pipeline(labels=LabelsConfig(lowercase=True)))
     assert changed.labels_read == 3
     meta = json.loads((store.root / META_FILE).read_text())
     assert meta["text_cleaning"]["lowercase"] is True and len(meta["files"]) == 2
-    assert set(Store.open(relabel_join(store_dir, [b], Pipeline(labels=LabelsConfig()), replace=True).store).segments().column("instruction").to_pylist()) == {"b"}
+    replaced = relabel_join(store_dir, [b], Pipeline(labels=LabelsConfig()), replace=True)
+    assert set(Store.open(replaced.store).segments().column("instruction").to_pylist()) == {"b"}
 
 
 def test_time_unit_is_never_guessed(store_dir, tmp_path):
     plain = _csv(tmp_path / "plain.csv", [{"episode_id": "ep0000", "start": 1.0, "end": 4.0, "instruction": "x"}])
     report = relabel_join(store_dir, [plain], Pipeline(labels=LabelsConfig()))
     assert [r.reason for r in report.rejects] == ["bad_time_unit"]
-    bad_unit = _csv(tmp_path / "u.csv", [{"episode_id": "ep0000", "start": 1.0, "end": 4.0, "unit": "minutes", "instruction": "x"},
-                                         {"episode_id": "ep0000", "start": 30, "end": 120, "unit": "frames", "instruction": "y"}])
+    bad_unit = _csv(tmp_path / "u.csv", [
+        {"episode_id": "ep0000", "start": 1.0, "end": 4.0, "unit": "minutes", "instruction": "x"},
+        {"episode_id": "ep0000", "start": 30, "end": 120, "unit": "frames", "instruction": "y"}])
     report = relabel_join(store_dir, [bad_unit], Pipeline(labels=LabelsConfig()), replace=True)
     assert [r.reason for r in report.rejects] == ["bad_time_unit"] and report.segments == 1
     with pytest.raises(LtdataError, match="strict"):
@@ -243,7 +240,8 @@ def test_gap_split_or_reject(gap_store, tmp_path):
     assert not report.rejects
     # two frames across the dropout: only run 0's last step (it shows frame f) lies between their captures
     edge = [s for s in seg if s["instruction"] == "inside the gap"]
-    assert [(s["run"], s["first_step"], s["last_step"]) for s in edge] == [(0, runs[0]["n_steps"] - 1, runs[0]["n_steps"] - 1)]
+    last = runs[0]["n_steps"] - 1
+    assert [(s["run"], s["first_step"], s["last_step"]) for s in edge] == [(0, last, last)]
     report = relabel_join(work, [labels], Pipeline(labels=LabelsConfig(gap_policy="reject")))
     assert [(r.record, r.reason) for r in report.rejects] == [("row 0", "spans_gap")]
     assert sorted(s["instruction"] for s in Store.open(work).segments().to_pylist()) == ["before", "inside the gap"]
@@ -275,3 +273,15 @@ def test_timeline_pieces_reproduce_frames():
     jitter = cap + rng.integers(-5000, 5000, cap.size)  # irregular clocks degrade to exact per-frame pieces
     q = pieces(jitter, vid)
     assert q["n_frames"].sum() == cap.size
+
+
+def test_a_mistyped_label_path_is_reported_once_not_on_every_later_join(store_dir, tmp_path):
+    good = _csv(tmp_path / "a.csv", [{"episode_id": "ep0000", "start_s": 1.0, "end_s": 4.0, "instruction": "a"}])
+    typo = tmp_path / "a_typo.csv"
+    first = relabel_join(store_dir, [good, typo], Pipeline(labels=LabelsConfig()))
+    assert [(r.reason, r.file) for r in first.rejects] == [("missing_file", str(typo.resolve()))]
+    later = _csv(tmp_path / "b.csv", [{"episode_id": "ep0001", "start_s": 1.0, "end_s": 4.0, "instruction": "b"}])
+    second = relabel_join(store_dir, [later], Pipeline(labels=LabelsConfig()))
+    assert second.rejects == [] and Store.open(store_dir).rejects("relabel-join") == []
+    assert str(typo.resolve()) not in json.loads((Path(store_dir) / META_FILE).read_text())["files"]
+    assert set(Store.open(store_dir).segments().column("instruction").to_pylist()) == {"a", "b"}

@@ -17,8 +17,6 @@ from ltdata.labels.synthetic import write_labels
 from ltdata.stages.relabel_join import relabel_join
 from ltdata.store import Store
 
-from .test_labels_join import base_store  # noqa: F401  (the shared ingested store fixture)
-
 # The shape of a Label Studio 1.x "JSON" export for a Video + TimelineLabels + per-region TextArea
 # project (two annotators on task 1, a cancelled annotation, a region without text, a task of an
 # episode that is not in the store, a region with two ranges).
@@ -39,7 +37,8 @@ EXPORT = """[
          "id": "r1c", "from_name": "behaviour", "to_name": "video", "type": "timelinelabels", "origin": "manual"}
       ],
       "was_cancelled": false, "ground_truth": false, "created_at": "2024-05-02T10:11:12.000000Z",
-      "updated_at": "2024-05-02T10:15:00.000000Z", "lead_time": 512.3, "task": 1, "project": 7, "parent_prediction": null},
+      "updated_at": "2024-05-02T10:15:00.000000Z", "lead_time": 512.3, "task": 1, "project": 7,
+      "parent_prediction": null},
      {"id": 12, "completed_by": 5,
       "result": [
         {"value": {"ranges": [{"start": 31, "end": 121}], "timelinelabels": ["behaviour"]},
@@ -47,19 +46,22 @@ EXPORT = """[
         {"value": {"text": ["push the red star up"]}, "id": "q9", "from_name": "instruction", "to_name": "video",
          "type": "textarea", "origin": "manual"}
       ],
-      "was_cancelled": false, "ground_truth": false, "created_at": "2024-05-03T09:00:00.000000Z", "lead_time": 300.0, "task": 1},
+      "was_cancelled": false, "ground_truth": false, "created_at": "2024-05-03T09:00:00.000000Z", "lead_time": 300.0,
+      "task": 1},
      {"id": 13, "completed_by": 6, "result": [
         {"value": {"ranges": [{"start": 1, "end": 300}], "timelinelabels": ["behaviour"]},
          "id": "zz", "from_name": "behaviour", "to_name": "video", "type": "timelinelabels"}],
       "was_cancelled": true, "task": 1}
    ],
-   "predictions": [], "meta": {}, "created_at": "2024-05-01T08:00:00.000000Z", "updated_at": "2024-05-03T09:00:00.000000Z",
+   "predictions": [], "meta": {}, "created_at": "2024-05-01T08:00:00.000000Z",
+   "updated_at": "2024-05-03T09:00:00.000000Z",
    "inner_id": 1, "total_annotations": 3, "cancelled_annotations": 1, "total_predictions": 0, "project": 7},
   {"id": 2, "data": {"video": "/data/local-files/?d=raw/old/main.mp4", "episode_id": "not-ingested"},
    "annotations": [{"id": 21, "completed_by": 3, "result": [
         {"value": {"ranges": [{"start": 5, "end": 90}], "timelinelabels": ["behaviour"]},
          "id": "x1", "from_name": "behaviour", "to_name": "video", "type": "timelinelabels"},
-        {"value": {"text": ["slide the green star down"]}, "id": "x1", "from_name": "instruction", "to_name": "video", "type": "textarea"}],
+        {"value": {"text": ["slide the green star down"]}, "id": "x1", "from_name": "instruction", "to_name": "video",
+         "type": "textarea"}],
      "was_cancelled": false, "task": 2}],
    "predictions": [], "project": 7}
 ]
@@ -94,8 +96,8 @@ def test_import_joins_with_rejects(base_store, tmp_path):
     assert red and all(s["count"] == 2 for s in red)  # two annotators, same frames and cleaned text
     assert {s["annotator"] for s in red} == {"ann@example.com"}  # the first in file order is kept
     # the same behaviour as a native frame-unit label lands on the same steps
-    native = write_labels(tmp_path / "n.csv", pa.table({"episode_id": ["ep0000"], "start_frame": [30], "end_frame": [120],
-                                                         "instruction": ["push the red star up"]}))
+    native = write_labels(tmp_path / "n.csv", pa.table({"episode_id": ["ep0000"], "start_frame": [30],
+                                                         "end_frame": [120], "instruction": ["push the red star up"]}))
     relabel_join(store_dir, [native], Pipeline(labels=LabelsConfig()))
     pieces = pq.read_table(store_dir / "segment_labels.parquet").to_pylist()
     ranges = {}
@@ -107,13 +109,15 @@ def test_import_joins_with_rejects(base_store, tmp_path):
 
 def test_export_tasks_then_import_roundtrip(base_store, tmp_path):
     out = tmp_path / "tasks.json"
-    res = CliRunner().invoke(app, ["labels", "export-tasks", str(base_store), "--out", str(out), "--url-prefix", "/data/local-files/?d=",
-                                   "--relative-to", str(Path(Store.open(base_store).frame_source("ep0000", "main").path).parents[2])])
+    raw_root = Path(Store.open(base_store).frame_source("ep0000", "main").path).parents[2]
+    res = CliRunner().invoke(app, ["labels", "export-tasks", str(base_store), "--out", str(out),
+                                   "--url-prefix", "/data/local-files/?d=", "--relative-to", str(raw_root)])
     assert res.exit_code == 0, res.output
     tasks = json.loads(out.read_text())
     store = Store.open(base_store)
     assert [t["data"]["episode_id"] for t in tasks] == store.episode_ids()
-    assert all(t["data"]["video"].startswith("/data/local-files/?d=") and t["data"]["video"].endswith("main.mp4") for t in tasks)
+    videos = [t["data"]["video"] for t in tasks]
+    assert all(v.startswith("/data/local-files/?d=") and v.endswith("main.mp4") for v in videos)
     config = out.with_name("tasks.label_config.xml").read_text()
     assert 'frameRate="30"' in config and 'perRegion="true"' in config and "<TimelineLabels" in config
     # what Label Studio would export after an annotator labeled those tasks

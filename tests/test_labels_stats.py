@@ -15,8 +15,6 @@ from ltdata.labels.synthetic import write_labels
 from ltdata.stats import compute_stats, union_steps
 from ltdata.store import Store
 
-from .test_labels_join import base_store  # noqa: F401  (the shared ingested store fixture)
-
 
 def test_union_counts_each_step_once():
     seg = pa.table({"episode_id": ["a", "a", "a", "b", "a"], "run": [0, 0, 0, 0, 1],

@@ -29,6 +29,20 @@ def _post(url: str, body: dict, token: str) -> dict:
         return {"status": exc.code, **json.loads(exc.read())}
 
 
+def _rendered_off_a_regular_clock(times_ns: np.ndarray) -> bool:
+    """Whether a starved sim rendered (or stamped) 6+ consecutive frames over 35 % of a period off the best
+    regular clock through those times (what ingest's frame clock rejects as `clock_slip`)."""
+    slot = np.arange(len(times_ns))
+    line = np.polyval(np.polyfit(slot, times_ns, 1), slot)
+    period = np.median(np.diff(times_ns))
+    off = np.abs(times_ns - line) > 0.35 * period
+    run = best = 0
+    for o in off:
+        run = run + 1 if o else 0
+        best = max(best, run)
+    return best >= 6
+
+
 def test_web_teleop_recording_ingests_with_consistent_timings(tmp_path):
     seen: dict = {}
 
@@ -73,7 +87,13 @@ def test_web_teleop_recording_ingests_with_consistent_timings(tmp_path):
     # ingest reads it unchanged, with the sim pipeline (latency 80 ms = the sim camera's)
     pipeline = load_pipeline("language_table_sim")
     report = ingest(tmp_path / "raw", tmp_path / "store", pipeline, qa_plots=False)
-    # gaps are reported (a starved shared CPU can stall the sim for > 50 ms); nothing else may be
+    # gaps are reported (a starved shared CPU can stall the sim for > 50 ms); nothing else may be, unless
+    # the sim itself rendered a run of frames far off any regular 30 Hz clock: then ingest must say so
+    captured = np.array(result.capture_ns["left"], dtype=np.float64)
+    received = pq.read_table(episode / "main.frames.parquet")["receive_time"].to_numpy().astype(np.float64)
+    if _rendered_off_a_regular_clock(captured) or _rendered_off_a_regular_clock(received):
+        assert [r.reason for r in report.rejects] == ["clock_slip"], report.rejects
+        return
     assert not [r for r in report.rejects if r.reason not in ("frame_gap", "robot_gap")], report.rejects
     store = Store.open(tmp_path / "store")
     (eid,) = store.episodes()["episode_id"].to_pylist()
@@ -83,7 +103,6 @@ def test_web_teleop_recording_ingests_with_consistent_timings(tmp_path):
     fps = (len(frames) - 1) / ((frames[-1] - frames[0]) / 1e9)
     assert 12 < fps < 36
     # ingest's capture times (fitted receive clock - 80 ms) land on the times the sim rendered
-    captured = np.array(result.capture_ns["left"])
     table = store.frames(eid, "main")
     assert table.num_rows == len(captured) == len(frames)
     err_ms = (table["capture_ns"].to_numpy() - captured) / 1e6
@@ -92,3 +111,40 @@ def test_web_teleop_recording_ingests_with_consistent_timings(tmp_path):
     assert np.median(np.abs(err_ms)) < 33 and np.abs(err_ms).max() < 100
     # every step's chosen frame was captured no later than the step
     assert np.all(steps["main.capture_ns"].to_numpy() <= steps["time_ns"].to_numpy())
+
+
+# ---------------------------------------------------------------------------- `ltdata collect --robot` on the CLI
+
+def test_collect_robot_records_without_reading_the_terminal(tmp_path):
+    from ltdata_cli.main import app
+    from typer.testing import CliRunner
+
+    raw = tmp_path / "raw"
+    res = CliRunner().invoke(app, ["collect", "--robot", "sim", "--no-terminal", "--port", "0", "--duration", "1",
+                                   "--out", str(raw)], input="")
+    assert res.exit_code == 0, res.output
+    assert "type an instruction" not in res.output  # no terminal console: an empty stdin did not end the session
+    (episode,) = [p for p in raw.iterdir() if not p.name.startswith(".")]  # .sessions/ holds the session log
+    assert read_manifest(episode).robot_id == "sim0" and (episode / "robot.parquet").is_file()
+    res = CliRunner().invoke(app, ["collect", "--robot", "sim", "--no-terminal", "--teleop", "keyboard", "--out",
+                                   str(tmp_path / "kb")])
+    assert res.exit_code == 2 and "--teleop keyboard reads its keys from this terminal" in res.output, res.output
+    assert not (tmp_path / "kb").exists()
+
+
+def test_collect_robot_help_is_the_recorders_not_the_simulators():
+    from ltdata_cli.main import app
+    from typer.testing import CliRunner
+
+    for argv in (["collect", "--robot", "--help"], ["collect", "--help", "--robot", "xarm:10.0.0.9"],
+                 ["collect", "--robot=sim", "--help"]):
+        res = CliRunner().invoke(app, argv)
+        assert res.exit_code == 0, (argv, res.output)
+        assert res.output.startswith("Usage: ltdata collect --robot [OPTIONS]"), (argv, res.output)
+        for flag in ("--teleop", "--camera", "--no-terminal", "--duration"):
+            assert flag in res.output, (argv, flag)
+        for sim_flag in ("--minutes", "--noisy-share", "--block-set", "--keep-failures"):
+            assert sim_flag not in res.output, (argv, sim_flag)
+    res = CliRunner().invoke(app, ["collect", "--help"])
+    text = " ".join(res.output.split())  # help text is wrapped at the terminal width
+    assert res.exit_code == 0 and "--minutes" in text and "`ltdata collect --robot --help` lists them" in text

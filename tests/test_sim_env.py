@@ -97,7 +97,7 @@ def test_substep_callback_and_rates():
         e = make_env(render_mode="none", control_rate_hz=rate)
         e.reset(seed=0)
         times = []
-        e.step(np.array([0.02, 0.0]), on_substep=lambda env: times.append(env.time_s))
+        e.step(np.array([0.02, 0.0]), on_substep=lambda env, seen=times: seen.append(env.time_s))
         assert len(times) == n and times[-1] == pytest.approx(n / 240.0)
         e.close()
     with pytest.raises(LtdataError, match="control rate"):

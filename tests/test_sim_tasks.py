@@ -108,7 +108,8 @@ def test_already_solved_task_is_refused():
     assert sample_task(rng, "block2block", near, Condition("block2block", A, B)) is None
     # A on the bottom side of B already (and B + offset inside the bounds): refused.
     side = state({A: (0.38, 0.0), B: (0.3, 0.0)})
-    assert sample_task(rng, "block2blockrelativelocation", side, Condition("block2blockrelativelocation", A, B, "bottom")) is None
+    bottom = Condition("block2blockrelativelocation", A, B, "bottom")
+    assert sample_task(rng, "block2blockrelativelocation", side, bottom) is None
 
 
 def test_paper_condition_counts():
@@ -135,7 +136,8 @@ def test_instruction_coverage_and_encoding(style):
         assert generate(rng, style, c.wording(board, avoid)) in options
     # Every synonym of a set shows up somewhere.
     texts = set(phrasings(style, Condition("block2absolutelocation", A, where="top_left").wording(board)))
-    words = ("push the", "slide the", "put the", "upper left corner") + (("towards the", "crescent") if style == "ltdata" else ())
+    words = ("push the", "slide the", "put the", "upper left corner")
+    words += ("towards the", "crescent") if style == "ltdata" else ()
     for word in words:
         assert any(word in t for t in texts), word
     code = encode_instruction("push the red moon")
@@ -168,4 +170,5 @@ def test_ltdata_grammar_reads_back_and_sides_are_prepositions():
         for text in phrasings("ltdata", w):
             assert "to the above" not in text and "to the below" not in text and "the the" not in text
             (r,) = parse_instruction(text, board, "ltdata")
-            assert (r.family, r.block, r.other, r.where, r.distance) == (w.family, w.block, w.other, w.where, w.distance)
+            fields = ("family", "block", "other", "where", "distance")
+            assert [getattr(r, f) for f in fields] == [getattr(w, f) for f in fields]

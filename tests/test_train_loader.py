@@ -170,6 +170,22 @@ def test_resizes_to_the_policy_image_size(toy_dataset):
     assert frames.shape == (ds.episodes[0].length, 24, 40, 3)
 
 
+def test_a_running_policy_resizes_camera_frames_exactly_as_the_loader_resized_training_frames(toy_dataset):
+    # The loader's frames at the model's size must be what LavaPolicy makes of the camera frame at the
+    # dataset's size: one resize function for both (FFmpeg's scaler in the loader and torch's in the policy
+    # gave other pixels)
+    from ltdata.policy.checkpoint import model_input
+
+    ds = LeRobotDatasetInfo(toy_dataset)
+    ep = ds.episodes[1]
+    native = decode_episode(ds, ep, *ds.video_size)
+    small = decode_episode(ds, ep, 24, 40)
+    for k in range(ep.length):
+        np.testing.assert_array_equal(model_input(native[k], (24, 40)).permute(1, 2, 0).numpy(), small[k])
+    floats = model_input(native[0].astype(np.float32) / 255.0, (24, 40))  # [0, 1] floats: the same frame
+    np.testing.assert_array_equal(floats.permute(1, 2, 0).numpy(), small[0])
+
+
 def test_missing_action_feature_is_a_clear_error(toy_dataset, tmp_path):
     root = _copy(toy_dataset, tmp_path)
     info = json.loads((root / "meta" / "info.json").read_text())

@@ -49,6 +49,23 @@ def test_tiny_overfit_loss_falls_tenfold(toy_dataset, tmp_path):  # noqa: F811
     assert result.val_loss is not None and np.isfinite(result.val_loss)
 
 
+def test_cosine_schedule_warms_up_then_falls_to_zero_and_reaches_the_optimizer(toy_dataset, tmp_path):  # noqa: F811
+    from ltdata.policy.train import learning_rate
+
+    cfg = tiny_config(20, lr=2e-3, lr_schedule="cosine", warmup_steps=4)
+    rates = [learning_rate(cfg, k) for k in range(20)]
+    np.testing.assert_allclose(rates[:4], [5e-4, 1e-3, 1.5e-3, 2e-3])
+    assert rates[4] == 2e-3 and all(a > b for a, b in zip(rates[4:], rates[5:])) and rates[-1] < 2e-3 * 0.01
+    assert abs(learning_rate(cfg, 4 + 8) - 1e-3) < 1e-12  # half way down the cosine: half the rate
+    assert {learning_rate(tiny_config(20), k) for k in range(20)} == {1e-3}  # the default stays the paper's
+    trainer = Trainer(toy_dataset, tmp_path / "run", cfg)
+    seen = []
+    trainer.run(on_step=lambda step, total, loss: seen.append(trainer.optimizer.param_groups[0]["lr"]))
+    np.testing.assert_allclose(seen, rates)
+    with pytest.raises(LtdataError, match="lr_schedule 'linear'"):
+        Trainer(toy_dataset, tmp_path / "bad", tiny_config(5, lr_schedule="linear"))
+
+
 def test_checkpoint_policy_matches_the_trained_model_and_protocol(toy_dataset, tmp_path):  # noqa: F811
     trainer = Trainer(toy_dataset, tmp_path / "run", tiny_config(3))
     result = trainer.run()

@@ -20,7 +20,8 @@ def test_parameter_count_matches_paper_at_180x320():
 def test_pyramid_and_token_count_at_180x320():
     model = Lava(LavaConfig(), CLIP_DIM)
     levels = model.image_encoder(torch.zeros(1, 3, 180, 320))
-    assert [tuple(x.shape[1:]) for x in levels] == [(32, 90, 160), (64, 45, 80), (128, 22, 40), (256, 11, 20), (256, 5, 10)]
+    assert [tuple(x.shape[1:]) for x in levels] == [(32, 90, 160), (64, 45, 80), (128, 22, 40), (256, 11, 20),
+                                                    (256, 5, 10)]
     assert model.encode_frames(torch.zeros(2, 3, 180, 320)).shape == (2, 1150, 128)
 
 

@@ -28,6 +28,20 @@ class TaskResources:
 
 DEFAULT_RESOURCES = TaskResources()
 
+_task_cpus: list[float] = []  # set in an executor's worker: the cores a task there may use
+
+
+def set_task_cpus(cpus: float) -> None:
+    """Called by an executor in its worker before each task: the cores that task may use."""
+    _task_cpus[:] = [max(1.0, float(cpus))]
+
+
+def task_cpus() -> float | None:
+    """The cores the running task may use when an executor runs it in a worker process (its share of
+    the machine, or its reservation on a Ray node); None in the caller's own process, whose thread
+    settings are the caller's to make."""
+    return _task_cpus[0] if _task_cpus else None
+
 
 def task_resources(num_cpus: float = 1.0, memory_mb: int = 0) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Declare a stage task's needs where the task is defined (docs/scale.md says how they were chosen)."""

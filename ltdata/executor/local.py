@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import LtdataError
-from .base import STARTUP_GRACE_S, OnFailure, failed
+from .base import STARTUP_GRACE_S, OnFailure, failed, set_task_cpus
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 PARENT_POLL_S = 0.5  # the fallback watch's period
@@ -148,8 +148,9 @@ def _map_inline(fn: Callable[..., Any], items: Iterable[Any], timeout_s: float,
 # ---------------------------------------------------------------------------- worker processes
 
 
-def _worker_main(conn: Connection, parent_pid: int) -> None:
+def _worker_main(conn: Connection, parent_pid: int, cpus: float) -> None:
     die_with_parent(parent_pid)
+    set_task_cpus(cpus)  # this worker's share of the machine (`task_cpus`: e.g. torch threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent decides
     while True:
         try:
@@ -186,9 +187,10 @@ def _portable(exc: BaseException, tb: str) -> BaseException:
 class _Worker:
     """One worker process, its pipe, and the task it holds."""
 
-    def __init__(self, ctx: Any):
+    def __init__(self, ctx: Any, cpus: float):
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main, args=(child, os.getpid()), daemon=True, name="ltdata-worker")
+        self.proc = ctx.Process(target=_worker_main, args=(child, os.getpid(), cpus), daemon=True,
+                                name="ltdata-worker")
         self.proc.start()
         child.close()
         self.index, self.item = -1, None  # the task it holds: its position in the input, the item
@@ -289,7 +291,7 @@ class _Pool:
         for w in self.workers:
             if not w.busy:
                 return w
-        self.workers.append(_Worker(self.ctx))
+        self.workers.append(_Worker(self.ctx, max(1, (os.cpu_count() or 1) // self.n)))
         return self.workers[-1]
 
     def _collect(self) -> list[tuple[int, Any]]:

@@ -23,7 +23,7 @@ from typing import Any
 
 from ..errors import InputError, UsageError
 from ..extras import require_extra
-from .base import DEFAULT_RESOURCES, STARTUP_GRACE_S, OnFailure, TaskResources, failed
+from .base import DEFAULT_RESOURCES, STARTUP_GRACE_S, OnFailure, TaskResources, failed, set_task_cpus
 from .local import Deadline, time_limit
 
 DEFAULT_MAX_RETRIES = 3
@@ -38,8 +38,10 @@ class KillOnce:
     key: str
 
 
-def _run_task(fn: Callable[..., Any], item: Any, timeout_s: float, kill_once: KillOnce | None) -> tuple[str, Any]:
+def _run_task(fn: Callable[..., Any], item: Any, timeout_s: float, kill_once: KillOnce | None,
+              cpus: float = 1.0) -> tuple[str, Any]:
     """The remote body: ("ok", result) or ("timeout", None). Exceptions travel back through Ray."""
+    set_task_cpus(cpus)  # what the task reserved (`task_cpus`: e.g. torch threads)
     if kill_once is not None and kill_once.key in str(item) and not os.path.exists(kill_once.marker):
         Path(kill_once.marker).write_text(str(os.getpid()))
         os.kill(os.getpid(), signal.SIGKILL)
@@ -168,7 +170,7 @@ class RayExecutor:
                     if nxt is None:
                         exhausted = True
                         break
-                    ref = remote.remote(fn, nxt[1], timeout_s, self.kill_once)
+                    ref = remote.remote(fn, nxt[1], timeout_s, self.kill_once, resources.num_cpus)
                     pending[ref] = (*nxt, _backstop(timeout_s))
                     taken += 1
                 if not pending:

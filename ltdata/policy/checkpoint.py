@@ -30,7 +30,7 @@ from ..extras import torch
 from ..files import atomic_write_json, new_tmp_dir, replace_dir
 from ..schema import SIM_RGB
 from .lava import Lava, LavaConfig
-from .loader import ActionStats
+from .loader import ActionStats, resize_frames
 from .text_encoders import TextEncoder, TextEncoderSpec, build_text_encoder, clean_instruction
 
 FORMAT = "ltdata-policy"
@@ -52,6 +52,9 @@ class PolicyMeta:
     camera: str
     step: int
     fingerprint: str
+    # (height, width) of the dataset's camera frames, which the loader resized to the model's input:
+    # the frames a running policy asks for (None: a checkpoint from before it was recorded)
+    frame_size: tuple[int, int] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -60,6 +63,7 @@ class PolicyMeta:
             "text_cleaning": self.text_cleaning, "action_stats": self.action_stats,
             "control_rate_hz": self.control_rate_hz, "image_size": [self.model.image_height, self.model.image_width],
             "camera": self.camera, "step": self.step, "fingerprint": self.fingerprint,
+            "frame_size": None if self.frame_size is None else list(self.frame_size),
         }
 
     @classmethod
@@ -73,7 +77,16 @@ class PolicyMeta:
             text_cleaning=dict(d["text_cleaning"]),
             action_stats=d["action_stats"], control_rate_hz=float(d["control_rate_hz"]), camera=str(d["camera"]),
             step=int(d["step"]), fingerprint=str(d["fingerprint"]),
+            frame_size=_frame_size(d.get("frame_size"), where),
         )
+
+
+def _frame_size(value: Any, where: str) -> tuple[int, int] | None:
+    if value is None:
+        return None
+    if not (isinstance(value, list) and len(value) == 2 and all(isinstance(v, int) and v >= 8 for v in value)):
+        raise LtdataError(f"{where}: frame_size must be [height, width] (whole numbers >= 8), not {value!r}")
+    return (value[0], value[1])
 
 
 def save_checkpoint(path: Path, meta: PolicyMeta, model: Lava, text: TextEncoder,
@@ -174,7 +187,11 @@ class LavaPolicy:
         self.text.to(self.device).eval()
         self.stats = ActionStats.from_dict(self.meta.action_stats)
         self.control_rate_hz = self.meta.control_rate_hz
-        self.image_size = (self.meta.model.image_height, self.meta.model.image_width)
+        self.input_size = (self.meta.model.image_height, self.meta.model.image_width)
+        # The camera's frames as the dataset held them: `model_input` brings them to input_size exactly as
+        # the loader brought the training frames (an evaluator rendering at input_size would hand it other
+        # pixels: a 64x36 render is not a downscaled 320x180 one)
+        self.image_size = self.meta.frame_size or self.input_size
         self._tokens: deque[torch.Tensor] = deque(maxlen=self.meta.model.history)
         self._lang: torch.Tensor | None = None
         self._lang_cache: dict[str, torch.Tensor] = {}
@@ -192,6 +209,10 @@ class LavaPolicy:
         self._lang = self._lang_cache[cleaned]
         self.instruction = cleaned
 
+    def model_input(self, rgb: np.ndarray) -> torch.Tensor:
+        """The (3, h, w) uint8 frame the model reads for camera frame `rgb` (HxWx3)."""
+        return model_input(rgb, self.input_size)
+
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         if self._lang is None:
             raise LtdataError("LavaPolicy.act before reset(instruction)")
@@ -199,12 +220,7 @@ class LavaPolicy:
         if rgb is None or rgb.ndim != 3 or rgb.shape[2] != 3:
             raise LtdataError(f"LavaPolicy.act: observation needs {SIM_RGB!r} as an HxWx3 uint8 image")
         with torch.inference_mode():
-            frame = torch.from_numpy(np.ascontiguousarray(rgb)).to(self.device).permute(2, 0, 1)[None]
-            frame = frame.float().div_(255.0) if frame.dtype == torch.uint8 else frame.float()
-            if tuple(frame.shape[-2:]) != self.image_size:
-                frame = torch.nn.functional.interpolate(frame, size=self.image_size, mode="bilinear",
-                                                        antialias=True, align_corners=False)
-            tokens = self.model.encode_frames(frame)[0]
+            tokens = self.model.encode_frames(self.model_input(rgb).to(self.device)[None])[0]
             if not self._tokens:
                 self._tokens.extend([tokens] * self._tokens.maxlen)  # type: ignore[operator]
             else:
@@ -212,6 +228,15 @@ class LavaPolicy:
             pred = self.model.forward_tokens(torch.stack(list(self._tokens))[None], self._lang)[0]
         action = self.stats.denormalize(pred.float().cpu().numpy())
         return np.clip(action, -ACTION_LIMIT, ACTION_LIMIT).astype(np.float32)
+
+
+def model_input(rgb: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
+    """An HxWx3 camera frame (uint8, or floats in [0, 1]) -> the (3, h, w) uint8 frame the model reads,
+    resized as the training loader resizes (`loader.resize_frames`)."""
+    frame = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None]
+    if frame.dtype != torch.uint8:
+        frame = frame.float().mul(255.0).round_().clamp_(0, 255).to(torch.uint8)
+    return resize_frames(frame, size)[0]
 
 
 def load_policy(path: str | Path, device: str = "cpu") -> LavaPolicy:

@@ -25,7 +25,10 @@ from ..errors import LtdataError
 
 @dataclass
 class LavaConfig:
-    """The paper's hyper-parameters (FACTS section 2); image size is configurable for CPU work."""
+    """LAVA as described in the Interactive Language paper (Lynch et al., arXiv:2210.06407, appendix "Model
+    architecture details" and "Training details") and the public reference config
+    (google-research/language-table, language_table/train/configs/language_table_sim_local.py);
+    the image size is configurable for CPU work."""
 
     image_height: int = 180
     image_width: int = 320

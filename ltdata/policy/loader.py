@@ -29,6 +29,8 @@ from ..store import atomic_write_bytes
 
 VALIDATION_SPLITS = ("validation", "val")
 STD_FLOOR = 1e-6  # a constant action axis must not divide by zero
+RESIZE_BATCH = 64  # decoded frames resized at a time
+CACHE_VERSION = 2  # 2: frames resized by resize_frames (1: by FFmpeg's scaler)
 
 
 @dataclass
@@ -206,8 +208,27 @@ class LeRobotDatasetInfo:
         return hashlib.sha256((self.root / INFO_PATH).read_bytes()).hexdigest()[:16]
 
 
+def resize_frames(frames: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(N, 3, H, W) uint8 -> (N, 3, height, width) uint8, bilinear with antialiasing.
+
+    The one downscale between a camera frame and the policy's input: the loader applies it to the
+    decoded dataset frames and a running policy (`LavaPolicy.act`) to its camera frames, so a
+    policy sees at run time what it was trained on."""
+    if tuple(frames.shape[-2:]) == tuple(size):
+        return frames
+    x = torch.nn.functional.interpolate(frames.float(), size=tuple(size), mode="bilinear", antialias=True,
+                                        align_corners=False)
+    return x.round_().clamp_(0, 255).to(torch.uint8)
+
+
+def _resize_into(out: np.ndarray, ks: list[int], frames: list[np.ndarray]) -> None:
+    batch = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2)
+    out[ks] = resize_frames(batch, out.shape[1:3]).permute(0, 2, 3, 1).numpy()
+
+
 def decode_episode(ds: LeRobotDatasetInfo, ep: Episode, height: int, width: int) -> np.ndarray:
-    """All frames of one episode, decoded in one sequential pass: (length, height, width, 3) uint8."""
+    """All frames of one episode, decoded in one sequential pass at the video's size and brought to
+    (height, width) by `resize_frames`: (length, height, width, 3) uint8."""
     import av
 
     from ..video import open_input  # the decode guard against FFmpeg's log callback (see there)
@@ -215,6 +236,8 @@ def decode_episode(ds: LeRobotDatasetInfo, ep: Episode, height: int, width: int)
     out = np.empty((ep.length, height, width, 3), dtype=np.uint8)
     filled = np.zeros(ep.length, dtype=bool)
     half = 0.5 / ds.fps
+    ks: list[int] = []
+    pending: list[np.ndarray] = []
     try:
         with open_input(ep.video) as container:
             stream = container.streams.video[0]
@@ -230,10 +253,16 @@ def decode_episode(ds: LeRobotDatasetInfo, ep: Episode, height: int, width: int)
                     continue
                 if k >= ep.length:
                     break
-                out[k] = frame.to_ndarray(format="rgb24", width=width, height=height)
+                ks.append(k)
+                pending.append(frame.to_ndarray(format="rgb24"))
                 filled[k] = True
+                if len(pending) == RESIZE_BATCH:
+                    _resize_into(out, ks, pending)
+                    ks, pending = [], []
     except (av.error.FFmpegError, OSError) as exc:
         raise InputError(f"{ep.video}: cannot decode episode {ep.index}: {exc}") from None
+    if pending:
+        _resize_into(out, ks, pending)
     if not filled.all():
         raise InputError(f"{ep.video}: episode {ep.index} has {int(filled.sum())} of {ep.length} frames from "
                           f"t={ep.from_timestamp:.3f} s")
@@ -244,7 +273,7 @@ class FrameCache:
     """Decoded episodes as .npy files (memory-mapped on read), keyed by dataset, camera and size."""
 
     def __init__(self, root: Path, ds: LeRobotDatasetInfo, height: int, width: int):
-        key = f"{ds.fingerprint()}-{ds.camera_key}-{height}x{width}"
+        key = f"v{CACHE_VERSION}-{ds.fingerprint()}-{ds.camera_key}-{height}x{width}"
         self.dir = root / key
         self.dir.mkdir(parents=True, exist_ok=True)
 

@@ -77,7 +77,8 @@ class FrozenTextEncoder(TextEncoder):
 
 
 def _no_tensorflow() -> None:
-    """transformers' TensorFlow integration fails with Keras 3 (FACTS section 8); we never need it."""
+    """transformers refuses to load its TensorFlow side under Keras 3 (a ValueError asking for tf-keras, raised in
+    its modeling_tf_utils.py) when TensorFlow is installed; USE_TF=0 keeps it away, and we never need it."""
     os.environ.setdefault("USE_TF", "0")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
 

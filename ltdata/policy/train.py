@@ -9,6 +9,7 @@ with the weights an uninterrupted one would have (on CPU, where kernels are dete
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from contextlib import nullcontext
@@ -64,6 +65,10 @@ class TrainConfig:
     batch_size: int = 64  # per loader batch; an optimizer step takes grad_accum of them
     grad_accum: int = 1
     lr: float = 1e-3
+    # "constant" (the paper's) or "cosine": after warmup_steps of linear warm-up, lr falls along a half
+    # cosine to 0 at `steps` (a fit to a few episodes settles instead of bouncing at the full rate)
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    warmup_steps: int = 0
     val_every: int = 200  # steps; 0 = only at the end
     val_batches: int = 20  # batches per validation: the same bounded sample each time; 0 = the whole split
     checkpoint_every: int = 500
@@ -115,8 +120,10 @@ class Trainer:
 
     def __init__(self, dataset: str | Path, out: str | Path, cfg: TrainConfig):
         self.cfg, self.out = cfg, Path(out)
-        if cfg.grad_accum < 1 or cfg.batch_size < 1 or cfg.steps < 0:
-            raise LtdataError("train: steps >= 0, batch_size >= 1 and grad_accum >= 1 are required")
+        if cfg.grad_accum < 1 or cfg.batch_size < 1 or cfg.steps < 0 or cfg.warmup_steps < 0:
+            raise LtdataError("train: steps >= 0, warmup_steps >= 0, batch_size >= 1 and grad_accum >= 1 are required")
+        if cfg.lr_schedule not in ("constant", "cosine"):
+            raise LtdataError(f"train: lr_schedule {cfg.lr_schedule!r} is not constant or cosine")
         self.ds = LeRobotDatasetInfo(dataset, cfg.loader.camera)
         self.device = _resolve_device(cfg.device)
         cuda = self.device.type == "cuda"
@@ -199,7 +206,7 @@ class Trainer:
         return PolicyMeta(model=self.cfg.model, text_encoder=self.cfg.text_encoder, text_dim=self.text.dim,
                           text_cleaning=self.cleaning, action_stats=self.ds.stats.to_dict(),
                           control_rate_hz=self.ds.fps, camera=self.ds.camera_key, step=self.step,
-                          fingerprint=self.fingerprint)
+                          fingerprint=self.fingerprint, frame_size=self.ds.video_size)
 
     def save(self) -> Path:
         # Tensors and plain containers only (RNG states are uint8 tensors): loadable with weights_only=True.
@@ -284,6 +291,8 @@ class Trainer:
                 (loss / cfg.grad_accum).backward()
                 step_loss += float(loss.detach()) / cfg.grad_accum
                 window.samples += len(batch["action"])
+            for group in self.optimizer.param_groups:
+                group["lr"] = learning_rate(cfg, self.step)
             self.optimizer.step()
             self.step += 1
             window.loss_sum, window.steps = window.loss_sum + step_loss, window.steps + 1
@@ -314,6 +323,17 @@ class Trainer:
             if last:
                 break
         stream.close()
+
+
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    """The rate of optimizer step `step` (0-based): a function of the step alone, so a resumed run
+    continues the schedule where it stopped."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    span = max(cfg.steps - cfg.warmup_steps, 1)
+    return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(step - cfg.warmup_steps, span) / span))
 
 
 @dataclass

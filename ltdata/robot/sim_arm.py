@@ -12,7 +12,6 @@ data and recordings carry receive times that ingest's latency model turns back i
 from __future__ import annotations
 
 import collections
-import multiprocessing as mp
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -20,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import LtdataError
+from ..executor.process import start_child
 from ..sim import constants as C
 from ..sim.state import SimState
 from .arm import ArmState
@@ -114,11 +114,7 @@ class SimWorld:
     def start(self) -> None:
         if self._proc is not None:
             return
-        ctx = mp.get_context("spawn")  # never fork a parent holding torch/pybullet state
-        parent, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_world_main, args=(child, self.config), name=f"sim-{self.name}", daemon=True)
-        self._proc.start()
-        child.close()
+        self._proc, parent = start_child(_world_main, self.config, name=f"sim-{self.name}")
         self._conn = parent
         if not parent.poll(START_TIMEOUT_S):
             self._proc.kill()

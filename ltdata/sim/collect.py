@@ -32,26 +32,23 @@ import numpy as np
 import pyarrow as pa
 
 from ..errors import LtdataError
-from ..executor import Executor, LocalExecutor
+from ..executor import Executor, LocalExecutor, task_resources
 from ..files import atomic_write_bytes, atomic_write_json, fingerprint, remove_leftover_dirs
-from ..schema import SIM_RGB
 from ..sources.raw import MANIFEST, RawEpisodeWriter
 from . import constants as C
 from .env import EnvConfig, LanguageTableEnv
 from .instructions import generate
 from .play import Behaviour, PlayOperator, PlayParams
+from .recorder import TRUTH_ARRAYS, Recording, csv_bytes, host_times, joint_columns, label_table, rate_mask
 from .state import SimState
 from .tasks import Condition, bind_task
 
 RAW_DIR = "raw"
 LABELS_DIR = "labels"
-TRUTH_ARRAYS = "truth.npz"
 TRUTH_JSON = "truth.json"
-CAMERA = SIM_RGB  # the camera's name: the simulator's observation key
 COLLECT_VERSION = 2  # 2: the parity simulator (public resets, IK, looks); relative moves carry their distance
 ANNOTATOR = "sim-hindsight"
 MEDIUM_JOINERS = (" and then ", " then ", " and ")
-LABEL_COLUMNS = ("episode_id", "start_frame", "end_frame", "instruction", "annotator", "label_id")
 
 
 @dataclass(frozen=True)
@@ -271,7 +268,7 @@ def make_labels(episode_id: str, behaviours: list[Behaviour], truth: CollectTrut
     picked = [("short", short[i]) for i in rng.choice(len(short), n_short, replace=False)] if n_short else []
     picked += [("medium", medium[i]) for i in rng.choice(len(medium), n_medium, replace=False)] if n_medium else []
     picked.sort(key=lambda hs: (hs[1].start_frame, hs[1].end_frame, hs[0]))
-    rows: dict[str, list] = {c: [] for c in LABEL_COLUMNS}
+    rows = []
     truths = []
     for j, (horizon, span) in enumerate(picked):
         parts = [generate(rng, "ltdata", b.condition.wording(tuple(b.task.start_xy),
@@ -284,8 +281,7 @@ def make_labels(episode_id: str, behaviours: list[Behaviour], truth: CollectTrut
         end_state = truth.state_at(span.behaviours[-1].end)
         each = [bool(b.task.success(end_state)) for b in span.behaviours]
         label_id = f"{episode_id}-L{j:03d}"
-        for col, v in zip(LABEL_COLUMNS, (episode_id, span.start_frame, span.end_frame, text, ANNOTATOR, label_id)):
-            rows[col].append(v)
+        rows.append((episode_id, span.start_frame, span.end_frame, text, ANNOTATOR, label_id))
         truths.append({
             "label_id": label_id, "horizon": horizon, "behaviours": [b.index for b in span.behaviours],
             "conditions": [asdict(b.condition) for b in span.behaviours], "start_frame": span.start_frame,
@@ -293,16 +289,7 @@ def make_labels(episode_id: str, behaviours: list[Behaviour], truth: CollectTrut
             "end_substep": span.behaviours[-1].end,
             "instruction": text, "clean_instruction": clean, "noisy": noisy, "success": all(each), "each_success": each,
         })
-    table = pa.table({c: pa.array(rows[c], pa.int64() if c.endswith("_frame") else pa.string()) for c in LABEL_COLUMNS})
-    return table, truths
-
-
-def _csv_bytes(table: pa.Table) -> bytes:
-    import pyarrow.csv as pcsv
-
-    sink = pa.BufferOutputStream()
-    pcsv.write_csv(table, sink)
-    return sink.getvalue().to_pybytes()
+    return label_table(rows), truths
 
 
 # ---------------------------------------------------------------------------- one episode
@@ -324,15 +311,7 @@ def _done(task: EpisodeTask, fp: str) -> CollectedEpisode | None:
     return CollectedEpisode(task.episode_id, wall_s=0.0, render_s=0.0, resumed=True, **extra["result"])
 
 
-def _rate_mask(n: int, rate_hz: float) -> np.ndarray:
-    """Substeps nearest to each 1/rate_hz instant (at 100 Hz: 2 or 3 substeps apart)."""
-    mask = np.zeros(n, bool)
-    k = np.arange(int(n * C.TIME_STEP * rate_hz) + 2)
-    idx = np.rint(k / (rate_hz * C.TIME_STEP)).astype(np.int64)
-    mask[idx[idx < n]] = True
-    return mask
-
-
+@task_resources(num_cpus=1, memory_mb=1024)
 def record_episode(task: EpisodeTask) -> CollectedEpisode:
     """Simulate, record and label one episode (resumed when an identical one is already written)."""
     cfg = task.config
@@ -348,81 +327,63 @@ def record_episode(task: EpisodeTask) -> CollectedEpisode:
         env.reset(seed=int(env_seq.generate_state(1)[0]))
         operator = PlayOperator(np.random.default_rng(play_seq), cfg.play)
         n = int(round(task.duration_s / C.TIME_STEP)) + 1  # substeps 0..n-1
-        every_frame = int(round(1.0 / (cfg.fps * C.TIME_STEP)))
         epoch = cfg.epoch_ns + task.index * 10**12 + int(cam_rng.integers(0, 10**9))
-        substep_ns = epoch + np.rint(np.arange(n) * (C.TIME_STEP * 1e9)).astype(np.int64)
-        command = _rate_mask(n, cfg.command_hz)
-        sample = _rate_mask(n, cfg.robot_hz) | command  # a held target is exact at every tick
-        frame_sub = np.arange(0, n, every_frame)
-        keep = cam_rng.random(frame_sub.size) >= cfg.drop_rate
-        keep[0] = True
-        jitter = np.rint(cam_rng.normal(0.0, cfg.jitter_s * 1e9, frame_sub.size)).astype(np.int64)
-        k = len(env.blocks)
-        block_xy, block_yaw = np.zeros((n, k, 2)), np.zeros((n, k))
-        effector, target = np.zeros((n, 2)), np.zeros((n, 2))
-        captured, receive = [], []
-        render_s = 0.0
-        size = (cfg.height, cfg.width)
+        command = rate_mask(n, cfg.command_hz)
+        sample = rate_mask(n, cfg.robot_hz) | command  # a held target is exact at every tick
         with RawEpisodeWriter(task.out / RAW_DIR, task.episode_id, robot_id=cfg.robot_id, operator="scripted-play",
                               time_unit="ns") as writer:
-            cam = writer.add_camera(CAMERA, cfg.width, cfg.height, cfg.fps, primary=True, crf=cfg.crf)
-            state = env.state()
-            last_receive = -1
-            for s in range(n):
-                if s:
-                    env.substep()
-                    state = env.state()
-                if command[s]:
-                    env.set_target(operator.act(state, s))
-                    state = replace(state, target_xy=env.state().target_xy)
-                block_xy[s], block_yaw[s] = state.block_xy, state.block_yaw
-                effector[s], target[s] = state.effector_xy, state.target_xy
-                if sample[s]:
-                    joints = env.joint_positions()
-                    writer.add_robot_sample(int(substep_ns[s]), state.effector_xy, state.target_xy,
-                                            **{f"joint_{j + 1}": float(q) for j, q in enumerate(joints)})
-                if s % every_frame == 0 and keep[s // every_frame]:
-                    t0 = time.perf_counter()
-                    rgb = env.render_rgb(size)
-                    render_s += time.perf_counter() - t0
-                    r = max(int(substep_ns[s]) + int(round(cfg.latency_s * 1e9)) + int(jitter[s // every_frame]),
-                            last_receive + 1)
-                    cam.add_frame(rgb, r)
-                    last_receive = r
-                    captured.append(s)
-                    receive.append(r)
-            operator.close(state, n - 1)
-            capture_substep = np.asarray(captured, np.int64)
-            truth = CollectTruth(cfg.latency_s, substep_ns, env.blocks, block_xy, block_yaw, effector, target,
-                                 capture_substep,
-                                 substep_ns[capture_substep], np.asarray(receive, np.int64), substep_ns[sample], {})
-            labels, label_truth = make_labels(task.episode_id, operator.behaviours, truth, cfg, label_rng)
-            outcomes: dict[str, int] = {}
-            for b in operator.behaviours:
-                outcomes[b.outcome] = outcomes.get(b.outcome, 0) + 1
-            counts = {"sim_s": (n - 1) * C.TIME_STEP, "behaviours": len(operator.behaviours), "outcomes": outcomes,
-                      "labels": labels.num_rows, "frames": int(capture_substep.size)}
-            np.savez_compressed(writer.tmp_dir / TRUTH_ARRAYS, latency_s=cfg.latency_s, substep_ns=substep_ns,
-                                block_xy=block_xy,
-                                block_yaw=block_yaw, effector=effector, target=target, capture_substep=capture_substep,
-                                capture_ns=truth.capture_ns, receive_ns=truth.receive_ns, robot_ns=truth.robot_ns)
-            atomic_write_json(writer.tmp_dir / TRUTH_JSON, {
-                "episode_id": task.episode_id, "blocks": list(env.blocks), "latency_s": cfg.latency_s,
-                "jitter_s": cfg.jitter_s,
-                "drop_rate": cfg.drop_rate, "time_step_s": C.TIME_STEP, "epoch_ns": epoch,
-                "prompts": [{"kind": p.kind, "text": p.text, "start_substep": p.start} for p in operator.prompts],
-                "behaviours": [_behaviour_dict(b) for b in operator.behaviours], "labels": label_truth,
-            })
-            atomic_write_bytes(task.out / LABELS_DIR / f"{task.episode_id}.csv", _csv_bytes(labels))
-            writer.set_metadata(prompts=[p.text for p in operator.prompts], extra={
-                "generator": "ltdata.sim.collect", "seed": cfg.seed, "index": task.index, "fingerprint": fp,
-                "block_set": cfg.block_set, "blocks": list(env.blocks), "physics_hz": 1 / C.TIME_STEP,
-                "prompt_times_s": [p.start * C.TIME_STEP for p in operator.prompts], "result": counts,
-            })
+            rec = Recording(writer, cfg, host_times(epoch, n), sample, len(env.blocks), cam_rng)
+            _play(env, operator, rec, command)
+            counts = _write_episode(task, fp, env, operator, rec, epoch, label_rng)
     finally:
         env.close()
-    return CollectedEpisode(task.episode_id, wall_s=time.perf_counter() - t_wall, render_s=render_s, **counts)
+    return CollectedEpisode(task.episode_id, wall_s=time.perf_counter() - t_wall, render_s=rec.camera.render_s,
+                            **counts)
 
+
+def _play(env: LanguageTableEnv, operator: PlayOperator, rec: Recording, command: np.ndarray) -> None:
+    """Let the operator drive every substep of the recording (targets at `command` substeps), then
+    close its last behaviour."""
+    n = rec.substep_ns.size
+    state = env.state()
+    for s in range(n):
+        if s:
+            env.substep()
+            state = env.state()
+        if command[s]:
+            env.set_target(operator.act(state, s))
+            state = replace(state, target_xy=env.state().target_xy)
+        if rec.sample[s]:
+            rec.log(s, state, joint_columns(env))
+        rec.end_substep(env, s, state)
+    operator.close(state, n - 1)
+
+
+def _write_episode(task: EpisodeTask, fp: str, env: LanguageTableEnv, operator: PlayOperator, rec: Recording,
+                   epoch: int, label_rng: np.random.Generator) -> dict[str, Any]:
+    """Label the played episode and write its ground truth, label file and metadata; its counts."""
+    cfg = task.config
+    n = rec.substep_ns.size
+    truth = CollectTruth(blocks=env.blocks, meta={}, **rec.save_truth(cfg.latency_s, n))
+    labels, label_truth = make_labels(task.episode_id, operator.behaviours, truth, cfg, label_rng)
+    outcomes: dict[str, int] = {}
+    for b in operator.behaviours:
+        outcomes[b.outcome] = outcomes.get(b.outcome, 0) + 1
+    counts = {"sim_s": (n - 1) * C.TIME_STEP, "behaviours": len(operator.behaviours), "outcomes": outcomes,
+              "labels": labels.num_rows, "frames": int(truth.capture_substep.size)}
+    atomic_write_json(rec.writer.tmp_dir / TRUTH_JSON, {
+        "episode_id": task.episode_id, "blocks": list(env.blocks), "latency_s": cfg.latency_s,
+        "jitter_s": cfg.jitter_s, "drop_rate": cfg.drop_rate, "time_step_s": C.TIME_STEP, "epoch_ns": epoch,
+        "prompts": [{"kind": p.kind, "text": p.text, "start_substep": p.start} for p in operator.prompts],
+        "behaviours": [_behaviour_dict(b) for b in operator.behaviours], "labels": label_truth,
+    })
+    atomic_write_bytes(task.out / LABELS_DIR / f"{task.episode_id}.csv", csv_bytes(labels))
+    rec.writer.set_metadata(prompts=[p.text for p in operator.prompts], extra={
+        "generator": "ltdata.sim.collect", "seed": cfg.seed, "index": task.index, "fingerprint": fp,
+        "block_set": cfg.block_set, "blocks": list(env.blocks), "physics_hz": 1 / C.TIME_STEP,
+        "prompt_times_s": [p.start * C.TIME_STEP for p in operator.prompts], "result": counts,
+    })
+    return counts
 
 def _behaviour_dict(b: Behaviour) -> dict[str, Any]:
     return {"index": b.index, "prompt": b.prompt, "condition": asdict(b.condition), "instruction": b.task.instruction,

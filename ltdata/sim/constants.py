@@ -1,8 +1,9 @@
-"""Every number of the Language-Table simulator in one place (FACTS.md section 3).
+"""Every number of the Language-Table simulator in one place.
 
 Workspace and reset boxes live in `ltdata.workspace`; this module holds physics, blocks, camera
 and task thresholds. Directions use the board convention: "up" is -x (towards the robot base),
-"left" is -y. The values are the public environment's (google-research/language-table), read
+"left" is -y. The values are the public environment's (google-research/language-table: chiefly
+language_table/environments/constants.py, language_table.py, blocks.py and utils/xarm_sim_robot.py), read
 from its source and checked side by side by `benchmarks/sim_parity.py`.
 """
 

@@ -4,13 +4,12 @@ Every episode's seed is derived from (seed, family, episode index) and each rese
 world, so the same seed gives the same episodes and numbers whatever the number of workers. The
 env runs in parity mode by default: the public benchmark's tasks, resets, looks and instructions,
 201 steps at most (its eval loop's allowance). SPL (Anderson et al. 2018) = mean_i S_i * l_i / max(p_i, l_i)
-with p_i the commanded effector path and l_i `Task.shortest_path` at reset (docs/eval.md).
+with p_i the commanded effector path and l_i `Task.shortest_path` at reset (docs/sim.md, SPL).
 """
 
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -20,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import LtdataError
-from ..executor import LocalExecutor
+from ..executor import Executor, LocalExecutor, task_cpus, task_resources
 from ..policy.baselines import RandomPolicy
 from ..policy.protocol import Policy, check_rate
 from ..schema import SIM_RGB
@@ -185,22 +184,24 @@ def _worker_setup(cfg: EvalConfig, seed: int, factory: PolicyFactory | None) -> 
     else:
         key = ("policy", cfg.policy, cfg.device)
         if key not in _WORKER:
-            if cfg.workers > 1 and multiprocessing.parent_process() is not None:
-                _share_cpu_threads(cfg.workers)  # in a worker process, never in the caller's
+            cpus = task_cpus()  # None in the caller's own process: its threads are the caller's business
+            if cpus is not None:
+                _share_cpu_threads(cpus)
             _WORKER[key] = make_policy(cfg.policy, None, seed, cfg.device)
         policy = _WORKER[key]
     env.rgb_observations = SIM_RGB in policy.observation_keys
     return env, policy
 
 
-def _share_cpu_threads(workers: int) -> None:
-    """Give each worker's torch its share of the cores: batch-1 inference in several processes that
-    each spin up every core's worth of threads is many times slower than one thread each."""
+def _share_cpu_threads(cpus: float) -> None:
+    """Give a worker's torch the cores its executor gave the task: batch-1 inference in several
+    processes that each spin up every core's worth of threads is many times slower than one thread each."""
     import torch
 
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))
+    torch.set_num_threads(max(1, int(cpus)))
 
 
+@task_resources(num_cpus=1, memory_mb=1024)  # one env and one policy, batch-1 inference (docs/scale.md)
 def run_episode(job: EpisodeJob) -> EvalEpisode:
     """One seeded episode: reset, act until success or max_steps."""
     cfg = job.config
@@ -244,8 +245,9 @@ def _write_video(folder: Path, job: EpisodeJob, frames: list[np.ndarray], fps: f
 
 
 def evaluate(cfg: EvalConfig, progress: Callable[[EvalEpisode], None] | None = None,
-             policy_factory: PolicyFactory | None = None) -> EvalReport:
-    """Run every (family, episode) job over `cfg.workers` processes; `policy_factory` overrides cfg.policy."""
+             policy_factory: PolicyFactory | None = None, *, executor: Executor | None = None) -> EvalReport:
+    """Run every (family, episode) job on `executor` (default: `cfg.workers` local processes);
+    `policy_factory` overrides cfg.policy."""
     families = check_families(cfg.families)
     if cfg.episodes < 1 or cfg.max_steps < 1:
         raise LtdataError("--episodes and --max-steps must be at least 1")
@@ -253,14 +255,23 @@ def evaluate(cfg: EvalConfig, progress: Callable[[EvalEpisode], None] | None = N
         # Fail early and clearly (rate, keys, image size) before any worker starts.
         env, policy = _worker_setup(cfg, 0, None)
         check_policy(policy, env)
+    executor = executor or LocalExecutor(cfg.workers)
+    _check_paths(executor, cfg, policy_factory is None)
     jobs = [EpisodeJob(cfg, fam, i, policy_factory) for fam in families for i in range(cfg.episodes)]
     results = []
-    for r in LocalExecutor(cfg.workers).map_unordered(run_episode, jobs):
+    for r in executor.map_unordered(run_episode, jobs):
         results.append(r)
         if progress is not None:
             progress(r)
     results.sort(key=lambda r: (families.index(r.family), r.index))
     return EvalReport(cfg, [_summarise(cfg, fam, [r for r in results if r.family == fam]) for fam in families], results)
+
+
+def _check_paths(executor: Executor, cfg: EvalConfig, checkpoint: bool) -> None:
+    """What the workers open: a checkpoint policy (read), the video folder (written)."""
+    readable = [Path(cfg.policy)] if checkpoint and cfg.policy not in BUILTIN_POLICIES else []
+    writable = [Path(cfg.video_dir)] if cfg.video_dir is not None else []
+    executor.check_paths(readable, writable)
 
 
 def _summarise(cfg: EvalConfig, family: str, results: list[EvalEpisode]) -> FamilyReport:

@@ -29,30 +29,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 
 from ..errors import LtdataError
-from ..executor import Executor
+from ..executor import Executor, task_resources
 from ..files import atomic_write_bytes, atomic_write_json, fingerprint, remove_leftover_dirs
 from ..sources.raw import MANIFEST, RawEpisodeWriter
 from . import constants as C
-from .collect import (
-    CAMERA,
-    LABEL_COLUMNS,
-    LABELS_DIR,
-    RAW_DIR,
-    TRUTH_ARRAYS,
-    TRUTH_JSON,
-    CollectConfig,
-    _csv_bytes,
-    _rate_mask,
-    run_episodes,
-)
+from .collect import LABELS_DIR, RAW_DIR, TRUTH_JSON, CollectConfig, run_episodes
 from .env import EnvConfig, LanguageTableEnv
 from .evaluate import episode_seed
 from .oracle import next_target
+from .recorder import Recording, csv_bytes, host_times, joint_columns, label_table, rate_mask
 from .state import Layout
-from .tasks import check_families
+from .tasks import Task, check_families
 
 ORACLE_VERSION = 1
 ANNOTATOR = "sim-oracle"
@@ -162,6 +151,45 @@ def _done(task: OracleTask, fp: str) -> OracleEpisode | None:
     return OracleEpisode(**extra["result"], resumed=True)
 
 
+@dataclass(frozen=True)
+class _Clock:
+    """An episode's substeps: ticks (a command each) at `first_tick + j * per_step`, which sit on whole
+    multiples of the control period of the host clock; at most `limit` substeps with the tail."""
+
+    first_tick: int
+    per_step: int
+    tail: int
+    limit: int
+    epoch_ns: int
+
+    @classmethod
+    def of(cls, task: OracleTask, cam_rng: np.random.Generator) -> _Clock:
+        cfg, rec = task.config, task.config.recorder
+        per_step = C.SUBSTEPS[cfg.control_rate_hz]
+        first_tick = per_step // 2
+        epoch = (rec.epoch_ns + task.position * 10**12 + int(cam_rng.integers(0, 1000)) * 10**9
+                 - int(round(first_tick * C.TIME_STEP * 1e9)))
+        tail = int(round(cfg.tail_s / C.TIME_STEP))
+        return cls(first_tick, per_step, tail, first_tick + cfg.max_steps * per_step + tail + 1, epoch)
+
+    def sample(self, robot_hz: float) -> np.ndarray:
+        """The robot log's substeps: ~`robot_hz` and every tick (the state each command answers)."""
+        sample = rate_mask(self.limit, robot_hz)
+        sample[self.first_tick::self.per_step] = True
+        return sample
+
+
+@dataclass
+class _Drive:
+    """How the oracle's drive went: its actions, the tick that ended it, the substeps recorded."""
+
+    actions: list[list[float]] = field(default_factory=list)
+    success: bool = False
+    end_tick: int = -1
+    substeps: int = 0
+
+
+@task_resources(num_cpus=1, memory_mb=1024)
 def record_oracle_episode(task: OracleTask) -> OracleEpisode:
     """Reset with the evaluator's seed, let the oracle drive, record and label (resumed when unchanged)."""
     cfg, rec = task.config, task.config.recorder
@@ -176,115 +204,107 @@ def record_oracle_episode(task: OracleTask) -> OracleEpisode:
     try:
         env.reset(seed=seed, options={"family": task.family})
         scene, bound, instruction = env.layout(), env.task, env.instruction
-        per_step = C.SUBSTEPS[cfg.control_rate_hz]
-        first_tick = per_step // 2
-        every_frame = int(round(1.0 / (rec.fps * C.TIME_STEP)))
-        # Tick j at substep first_tick + j * per_step sits on a whole multiple of the period of the host clock.
-        epoch = (rec.epoch_ns + task.position * 10**12 + int(cam_rng.integers(0, 1000)) * 10**9
-                 - int(round(first_tick * C.TIME_STEP * 1e9)))
-        tail = int(round(cfg.tail_s / C.TIME_STEP))
-        limit = first_tick + cfg.max_steps * per_step + tail + 1  # substeps at most
-        substep_ns = epoch + np.rint(np.arange(limit) * (C.TIME_STEP * 1e9)).astype(np.int64)
-        sample = _rate_mask(limit, rec.robot_hz)
-        sample[first_tick::per_step] = True  # the state each command answers
-        frame_sub = np.arange(0, limit, every_frame)
-        keep = cam_rng.random(frame_sub.size) >= rec.drop_rate
-        keep[0] = True
-        jitter = np.rint(cam_rng.normal(0.0, rec.jitter_s * 1e9, frame_sub.size)).astype(np.int64)
-        k = len(env.blocks)
-        block_xy, block_yaw = np.zeros((limit, k, 2)), np.zeros((limit, k))
-        effector, target = np.zeros((limit, 2)), np.zeros((limit, 2))
-        captured, receive, actions = [], [], []
-        success, end_tick, stop_at = False, -1, limit - 1
+        clock = _Clock.of(task, cam_rng)
         with RawEpisodeWriter(task.out / RAW_DIR, task.episode_id, robot_id=rec.robot_id, operator="scripted-oracle",
                               prompts=[instruction], time_unit="ns") as writer:
-            cam = writer.add_camera(CAMERA, rec.width, rec.height, rec.fps, primary=True, crf=rec.crf)
-            last_receive = -1
-            s = 0
-            while True:
-                if s:
-                    env.substep()
-                state = env.state()
-                tick, rem = divmod(s - first_tick, per_step)
-                cols = {c: float(v) for i in range(k) for c, v in zip(block_columns(i), state.block_xy[i])}
-                cols.update({f"joint_{j + 1}": float(q) for j, q in enumerate(env.joint_positions())})
-                if sample[s]:  # ticks are samples too (whole multiples of 10 ms)
-                    writer.add_robot_sample(int(substep_ns[s]), state.effector_xy, state.target_xy, **cols)
-                if end_tick < 0 and s >= first_tick and rem == 0:
-                    if bound.success(state) or tick >= cfg.max_steps:
-                        success, end_tick = bool(bound.success(state)), tick
-                        stop_at = s + tail
-                    else:
-                        nxt = next_target(bound, state, cfg.control_rate_hz)
-                        action = np.clip(nxt - state.target_xy, -C.ACTION_LIMIT, C.ACTION_LIMIT)
-                        actions.append(action.tolist())
-                        env.command(action)
-                        state = env.state()
-                        writer.add_robot_sample(int(substep_ns[s]) + COMMAND_LOG_NS, state.effector_xy, state.target_xy,
-                                                **cols)
-                block_xy[s], block_yaw[s], effector[s], target[s] = (state.block_xy, state.block_yaw, state.effector_xy,
-                                                                     state.target_xy)
-                if s % every_frame == 0 and keep[s // every_frame]:
-                    rgb = env.render_rgb((rec.height, rec.width))
-                    r = max(int(substep_ns[s]) + int(round(rec.latency_s * 1e9)) + int(jitter[s // every_frame]),
-                            last_receive + 1)
-                    cam.add_frame(rgb, r)
-                    last_receive = r
-                    captured.append(s)
-                    receive.append(r)
-                if s >= stop_at:
-                    break
-                s += 1
-            n = s + 1
-            capture_substep = np.asarray(captured, np.int64)
-            success_substep = first_tick + end_tick * per_step
-            # The label ends on the first frame at least half a period after the tick that ended the episode,
-            # so ingest's full steps reach that tick whatever the latency estimate's error (< half a period).
-            end_frame = int(np.searchsorted(capture_substep, success_substep + per_step // 2, side="left"))
-            end_frame = min(end_frame, capture_substep.size - 1)
-            labelled = success or cfg.keep_failures
-            label_truth = [{
-                "label_id": f"{task.episode_id}-L000", "horizon": "episode", "conditions": [asdict(bound.condition)],
-                "start_frame": 0, "end_frame": end_frame, "start_substep": 0, "end_substep": int(success_substep),
-                "instruction": instruction, "clean_instruction": instruction, "noisy": False, "success": success,
-                "each_success": [success],
-            }] if labelled else []
-            sim = {
-                "generator": "ltdata.sim.oracle_collect", "seed": seed, "collection_seed": rec.seed,
-                "index": task.index,
-                "family": task.family, "condition": asdict(bound.condition), "avoid": list(bound.avoid),
-                "instruction": instruction, "block_set": rec.block_set, "mode": "parity",
-                "control_rate_hz": cfg.control_rate_hz, "scene": layout_to_dict(scene), "scene_ns": int(substep_ns[0]),
-                "first_command_ns": int(substep_ns[first_tick]) + COMMAND_LOG_NS,
-                "block_columns": [list(block_columns(i)) for i in range(k)],
-                "success": success, "end_ns": int(substep_ns[success_substep]), "steps": len(actions),
-            }
-            result = {"episode_id": task.episode_id, "family": task.family, "success": success, "steps": len(actions),
-                      "labelled": labelled, "frames": int(capture_substep.size), "sim_s": (n - 1) * C.TIME_STEP}
-            np.savez_compressed(writer.tmp_dir / TRUTH_ARRAYS, latency_s=rec.latency_s, substep_ns=substep_ns[:n],
-                                block_xy=block_xy[:n], block_yaw=block_yaw[:n], effector=effector[:n],
-                                target=target[:n],
-                                capture_substep=capture_substep, capture_ns=substep_ns[capture_substep],
-                                receive_ns=np.asarray(receive, np.int64), robot_ns=substep_ns[:n][sample[:n]])
-            atomic_write_json(writer.tmp_dir / TRUTH_JSON, {
-                "episode_id": task.episode_id, "blocks": list(env.blocks), "latency_s": rec.latency_s,
-                "jitter_s": rec.jitter_s, "drop_rate": rec.drop_rate, "time_step_s": C.TIME_STEP, "epoch_ns": epoch,
-                "first_tick_substep": first_tick, "substeps_per_step": per_step, "oracle_actions": actions,
-                "sim": sim, "prompts": [], "behaviours": [], "labels": label_truth,
-            })
-            if labelled:
-                row = (task.episode_id, 0, end_frame, instruction, ANNOTATOR, f"{task.episode_id}-L000")
-                table = pa.table({c: pa.array([v], pa.int64() if c.endswith("_frame") else pa.string())
-                                  for c, v in zip(LABEL_COLUMNS, row)})
-                atomic_write_bytes(task.out / LABELS_DIR / f"{task.episode_id}.csv", _csv_bytes(table))
-            else:  # a failure kept out of the labels: no stale label file of an earlier run either
-                (task.out / LABELS_DIR / f"{task.episode_id}.csv").unlink(missing_ok=True)
-            writer.set_metadata(extra={"generator": "ltdata.sim.oracle_collect", "seed": rec.seed, "fingerprint": fp,
-                                       "block_set": rec.block_set, "blocks": list(env.blocks),
-                                       "physics_hz": 1 / C.TIME_STEP, "result": result, "sim": sim})
+            recording = Recording(writer, rec, host_times(clock.epoch_ns, clock.limit), clock.sample(rec.robot_hz),
+                                  len(env.blocks), cam_rng)
+            drive = _drive(env, bound, recording, clock, cfg)
+            sim = _sim_metadata(task, seed, env, scene, recording, clock, drive)
+            result = _write_oracle_episode(task, fp, env, recording, clock, drive, sim)
     finally:
         env.close()
     return OracleEpisode(**result, wall_s=time.perf_counter() - t_wall)
+
+
+def _drive(env: LanguageTableEnv, bound: Task, rec: Recording, clock: _Clock,
+           cfg: OracleCollectConfig) -> _Drive:
+    """Step the world substep by substep, the oracle commanding at each tick until success or
+    `max_steps`, then `tail` substeps more with the oracle holding still."""
+    drive = _Drive()
+    stop_at = clock.limit - 1
+    s = 0
+    while True:
+        if s:
+            env.substep()
+        state = env.state()
+        tick, rem = divmod(s - clock.first_tick, clock.per_step)
+        cols = {c: float(v) for i in range(len(env.blocks)) for c, v in zip(block_columns(i), state.block_xy[i])}
+        cols.update(joint_columns(env))
+        if rec.sample[s]:  # ticks are samples too (whole multiples of 10 ms)
+            rec.log(s, state, cols)
+        if drive.end_tick < 0 and s >= clock.first_tick and rem == 0:
+            drive.success = bool(bound.success(state))
+            if drive.success or tick >= cfg.max_steps:
+                drive.end_tick = tick
+                stop_at = s + clock.tail
+            else:
+                nxt = next_target(bound, state, cfg.control_rate_hz)
+                action = np.clip(nxt - state.target_xy, -C.ACTION_LIMIT, C.ACTION_LIMIT)
+                drive.actions.append(action.tolist())
+                env.command(action)
+                state = env.state()
+                rec.log(s, state, cols, after_ns=COMMAND_LOG_NS)
+        rec.end_substep(env, s, state)
+        if s >= stop_at:
+            drive.substeps = s + 1
+            return drive
+        s += 1
+
+
+def _sim_metadata(task: OracleTask, seed: int, env: LanguageTableEnv, scene: Layout, rec: Recording, clock: _Clock,
+                  drive: _Drive) -> dict[str, Any]:
+    """The manifest's `extra.sim` (and truth.json's): what replays and publishes the demonstration."""
+    bound, substep_ns = env.task, rec.substep_ns
+    return {
+        "generator": "ltdata.sim.oracle_collect", "seed": seed, "collection_seed": task.config.recorder.seed,
+        "index": task.index, "family": task.family, "condition": asdict(bound.condition), "avoid": list(bound.avoid),
+        "instruction": env.instruction, "block_set": task.config.recorder.block_set, "mode": "parity",
+        "control_rate_hz": task.config.control_rate_hz, "scene": layout_to_dict(scene),
+        "scene_ns": int(substep_ns[0]), "first_command_ns": int(substep_ns[clock.first_tick]) + COMMAND_LOG_NS,
+        "block_columns": [list(block_columns(i)) for i in range(len(env.blocks))],
+        "success": drive.success, "end_ns": int(substep_ns[clock.first_tick + drive.end_tick * clock.per_step]),
+        "steps": len(drive.actions),
+    }
+
+
+def _write_oracle_episode(task: OracleTask, fp: str, env: LanguageTableEnv, rec: Recording, clock: _Clock,
+                          drive: _Drive, sim: dict[str, Any]) -> dict[str, Any]:
+    """Write the driven episode's ground truth, its label (or remove a stale one) and metadata; its result."""
+    cfg = task.config
+    success_substep = clock.first_tick + drive.end_tick * clock.per_step
+    capture_substep = rec.save_truth(cfg.recorder.latency_s, drive.substeps)["capture_substep"]
+    # The label ends on the first frame at least half a period after the tick that ended the episode,
+    # so ingest's full steps reach that tick whatever the latency estimate's error (< half a period).
+    end_frame = int(np.searchsorted(capture_substep, success_substep + clock.per_step // 2, side="left"))
+    end_frame = min(end_frame, capture_substep.size - 1)
+    labelled = drive.success or cfg.keep_failures
+    label_id, instruction = f"{task.episode_id}-L000", env.instruction
+    label_truth = [{
+        "label_id": label_id, "horizon": "episode", "conditions": [asdict(env.task.condition)],
+        "start_frame": 0, "end_frame": end_frame, "start_substep": 0, "end_substep": int(success_substep),
+        "instruction": instruction, "clean_instruction": instruction, "noisy": False, "success": drive.success,
+        "each_success": [drive.success],
+    }] if labelled else []
+    atomic_write_json(rec.writer.tmp_dir / TRUTH_JSON, {
+        "episode_id": task.episode_id, "blocks": list(env.blocks), "latency_s": cfg.recorder.latency_s,
+        "jitter_s": cfg.recorder.jitter_s, "drop_rate": cfg.recorder.drop_rate, "time_step_s": C.TIME_STEP,
+        "epoch_ns": clock.epoch_ns, "first_tick_substep": clock.first_tick, "substeps_per_step": clock.per_step,
+        "oracle_actions": drive.actions, "sim": sim, "prompts": [], "behaviours": [], "labels": label_truth,
+    })
+    label_file = task.out / LABELS_DIR / f"{task.episode_id}.csv"
+    if labelled:
+        atomic_write_bytes(label_file, csv_bytes(label_table([(task.episode_id, 0, end_frame, instruction,
+                                                                ANNOTATOR, label_id)])))
+    else:  # a failure kept out of the labels: no stale label file of an earlier run either
+        label_file.unlink(missing_ok=True)
+    result = {"episode_id": task.episode_id, "family": task.family, "success": drive.success,
+              "steps": len(drive.actions), "labelled": labelled, "frames": int(capture_substep.size),
+              "sim_s": (drive.substeps - 1) * C.TIME_STEP}
+    rec.writer.set_metadata(extra={"generator": "ltdata.sim.oracle_collect", "seed": cfg.recorder.seed,
+                                   "fingerprint": fp, "block_set": cfg.recorder.block_set, "blocks": list(env.blocks),
+                                   "physics_hz": 1 / C.TIME_STEP, "result": result, "sim": sim})
+    return result
 
 
 def collect_oracle(out: str | Path, cfg: OracleCollectConfig, *, executor: Executor | None = None,

@@ -30,7 +30,9 @@ RENDER_MODES = ("fast", "reference", "none")
 
 @dataclass(frozen=True)
 class Camera:
-    """The fixed scene camera (FACTS.md: pose, focal 256.96 px at 180x320), scaled to `height`."""
+    """The fixed scene camera, scaled to `height`: pose and intrinsics (focal 0.803 x 320 = 256.96 px at 180x320)
+    as CAMERA_POSE, CAMERA_ORIENTATION and CAMERA_INTRINSICS in the public Language-Table environment
+    (google-research/language-table, language_table/environments/constants.py)."""
 
     height: int
     width: int

@@ -1,6 +1,7 @@
 """Task families: condition enumeration, sampling at reset, success rules and goal geometry.
 
-Success rules and sampling follow the public Language-Table rewards exactly (FACTS.md section 3):
+Success rules and sampling follow the public Language-Table rewards exactly (google-research/language-table,
+language_table/environments/rewards/*.py, one module per family):
 strict `<` tests on xy distances between block centres, the anchor-drag test of
 block2blockrelativelocation is `>`, point2block measures from the commanded effector target.
 Relative, block-to-block-relative and separate targets are drawn again (up to TASK_TRIES times)

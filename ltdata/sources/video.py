@@ -179,8 +179,7 @@ def iter_grey(path: Path, width: int) -> Iterator[tuple[int, np.ndarray]]:
     """(pts, grey image about `width` wide) for every frame, reading the luma plane directly."""
     container = _open(path)
     try:
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
+        stream = video.decode_threads(container.streams.video[0])
         step = None
         try:
             for frame in container.decode(stream):

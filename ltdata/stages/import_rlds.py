@@ -32,7 +32,7 @@ import pyarrow.parquet as pq
 
 from ..config import LabelsConfig, Pipeline, RldsImportConfig
 from ..errors import InputError, LtdataError, RejectError, StrictError
-from ..executor import Executor, LocalExecutor
+from ..executor import Executor, LocalExecutor, task_resources
 from ..formats import rlds
 from ..formats.rlds.mapping import EpisodeArrays, Layout, check_features, episode_arrays
 from ..formats.rlds.spec import SPLIT_ALIASES
@@ -248,6 +248,7 @@ class EpisodeResult:
     written: Path | None = None  # None: resumed (the store already holds this episode as it is)
 
 
+@task_resources(num_cpus=1, memory_mb=1024)  # one episode's arrays, already read by the parent (docs/scale.md)
 def import_episode(task: EpisodeTask) -> EpisodeResult:
     """Validate one episode and write its directory into a temp dir (a worker; the parent decides)."""
     try:
@@ -330,9 +331,11 @@ def import_rlds(rlds_dir: str | Path, out: str | Path, pipeline: Pipeline, *, ex
     Phases: open and check the dataset, run one task per episode (the executor, in read order),
     keep or reject each result, merge the store's tables, report."""
     src = _open_source(rlds_dir, pipeline)
+    executor = executor or LocalExecutor(1)
+    executor.check_paths([], [Path(out)])  # the parent reads the dataset; workers write into the store
     store = Store.create(out, StoreInfo(control_rate_hz=pipeline.sync.control_rate_hz, pipeline=pipeline.to_dict()))
     done = _Imported(src.ds_dir)
-    for res in (executor or LocalExecutor(1)).map_ordered(import_episode, _tasks(src, store, pipeline)):
+    for res in executor.map_ordered(import_episode, _tasks(src, store, pipeline)):
         done.take(res, store, strict)
         report(progress, "import", done=done.read, total=src.total)
     if done.read != len(done.records) + len(done.rejects):  # every episode read is imported or rejected

@@ -23,7 +23,7 @@ import pyarrow as pa
 
 from ..config import Pipeline
 from ..errors import InputError, RejectError, StrictError
-from ..executor import Executor, LocalExecutor
+from ..executor import Executor, LocalExecutor, task_resources
 from ..labels.timeline import write_episode_timeline
 from ..progress import Progress, report
 from ..schema import NS_PER_S, Reason, Reject, Stage
@@ -68,6 +68,7 @@ class SyncTask:
     config_digest: str  # fingerprint of the pipeline, computed once per ingest
 
 
+@task_resources(num_cpus=1, memory_mb=1024)  # one episode's tables and a frame at a time (docs/scale.md)
 def sync_episode(task: SyncTask) -> dict[str, Any]:
     """Ingest one raw episode; returns its merge record (also saved for resumes)."""
     store = Store(task.store_root)
@@ -343,6 +344,7 @@ def ingest(
     if not raw_dir.is_dir():
         raise InputError(f"{raw_dir}: raw directory not found")
     executor = executor or LocalExecutor(1)
+    executor.check_paths([raw_dir], [out])  # every worker reads the raw root and writes the store
     store = Store.create(out, StoreInfo(control_rate_hz=pipeline.sync.control_rate_hz, pipeline=pipeline.to_dict()))
     remove_leftover_dirs(store.episodes_dir)  # of a crashed run (one writer per store at a time)
     plan = _plan(raw_dir, pipeline, store, strict or strict_ticks)

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..config import Pipeline
 from ..errors import RejectError
+from ..executor import task_resources
 from ..sources.raw import read_manifest
 from ..store import Store, atomic_write_json, fingerprint
 from ..sync.latency import LatencyEstimate, estimate_latency, motion_energy
@@ -36,6 +37,7 @@ class LatencyTask:
     store_root: Path
 
 
+@task_resources(num_cpus=1, memory_mb=1024)  # decode at the motion-energy width, one episode's tables (docs/scale.md)
 def latency_prepass(task: LatencyTask) -> dict[str, Any]:
     """Estimate (or reuse the cached estimate of) each camera's latency for one raw episode."""
     try:

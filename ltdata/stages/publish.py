@@ -289,9 +289,11 @@ def publish(
     if not 0.0 <= pipeline.publish.validation_share < 1.0:
         raise UsageError(f"publish.validation_share {pipeline.publish.validation_share} must be in [0, 1)")
     check_output_folder(out)
+    executor = executor or LocalExecutor(1)
+    executor.check_paths([store.root], [out])  # workers read the store, write beside `out` (its partial folder)
     with exclusive_lock(out, "dataset", beside=True):
         try:
-            return _publish(store, out, pipeline, fmt, format_, append, executor or LocalExecutor(1), strict, progress)
+            return _publish(store, out, pipeline, fmt, format_, append, executor, strict, progress)
         except OSError as exc:
             if exc.errno not in WRITE_ERRNOS:
                 raise

@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 
 from .. import schema
 from ..errors import RejectError
+from ..executor import task_resources
 from ..formats.base import EpisodeSink, Format
 from ..formats.lerobot import image_hist
 from ..formats.plan import Job, PlannedEpisode, PublishedEpisode
@@ -54,6 +55,7 @@ class SourceResult:
     frames_decoded: int = 0
 
 
+@task_resources(num_cpus=1, memory_mb=2048)  # decode + resize + encode: the encoder's buffers (docs/scale.md)
 def publish_source(task: SourceTask) -> SourceResult:
     """Decode one store episode once and produce every output episode cut from it (or rejects)."""
     prev = load_result(task.work_dir, task.fingerprint)

@@ -241,7 +241,8 @@ def _map(store: Store, episodes: pa.Table, files: list[LabelFile], config: Label
 
 def _files_meta(plan: JoinPlan, files: list[LabelFile], new_pieces: pa.Table,
                 rejects: list[Reject]) -> dict[str, dict[str, Any]]:
-    """Every joined file's record for the sidecar: hash, labels, accepted pieces, rejects."""
+    """Every joined file's record for the sidecar: hash, labels, accepted pieces, rejects. A file that was not
+    there (a mistyped path) is reported by this run only: recorded, it would be re-reported by every later join."""
     files_meta = dict(plan.kept_files)
     by_file_rejects: dict[str, int] = {}
     for r in rejects:
@@ -251,7 +252,9 @@ def _files_meta(plan: JoinPlan, files: list[LabelFile], new_pieces: pa.Table,
     accepted_per_file = dict(zip(per_file.dictionary.to_pylist(), counts))
     for lf in files:
         f = str(lf.path)
-        files_meta[f] = {"hash": plan.hashes.get(f, "missing"), "labels": lf.labels.num_rows,
+        if plan.hashes.get(f, "missing") == "missing":
+            continue
+        files_meta[f] = {"hash": plan.hashes[f], "labels": lf.labels.num_rows,
                          "accepted_pieces": int(accepted_per_file.get(f, 0)), "rejects": by_file_rejects.get(f, 0)}
     return files_meta
 

@@ -34,7 +34,8 @@ def read(root: str, expected_path: str) -> dict:
 def write(out: str) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    feats = {"observation.images.cam": {"dtype": "video", "shape": (48, 64, 3), "names": ["height", "width", "channels"]},
+    feats = {"observation.images.cam": {"dtype": "video", "shape": (48, 64, 3),
+                                        "names": ["height", "width", "channels"]},
              "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
              "action": {"dtype": "float32", "shape": (2,), "names": ["dx", "dy"]}}
     ds = LeRobotDataset.create("local/stock", fps=10, root=out, features=feats, use_videos=True)

@@ -168,11 +168,10 @@ def video_frame_times(path: Path) -> tuple[np.ndarray, Fraction]:
 
 def iter_video_frames(path: Path, timestamps: list[float]) -> Iterator[np.ndarray]:
     """Decode the frames at the given times (seconds, ascending) of one dataset video, as RGB."""
-    from ...video import open_input  # the decode guard against FFmpeg's log callback (see there)
+    from ...video import decode_threads, open_input  # the decode guard against FFmpeg's log callback (see there)
 
     with open_input(path) as c:
-        s = c.streams.video[0]
-        s.thread_type = "AUTO"
+        s = decode_threads(c.streams.video[0])
         want = iter(timestamps)
         t = next(want, None)
         if t is None:

@@ -138,14 +138,23 @@ def episode_arrays(layout: Layout, cfg: RldsImportConfig, top: dict[str, Any], s
     n = len(steps.get(layout.action, []))
     if n == 0:
         raise RejectError(STAGE, where, "", Reason.TOO_SHORT, "episode has no steps")
-    images = [bytes(b) for b in steps[layout.image]]
-    first = images[0]
-    try:
-        import io
+    images, width, height = _images(layout, steps, where)
+    encoding = _image_format(images[0])
+    effector = _step_vectors(steps, layout.effector, cfg.effector_dims, n, where)
+    target = _step_vectors(steps, layout.target, cfg.effector_dims, n, where)
+    action = _step_vectors(steps, layout.action, cfg.action_dims, n, where)
+    instructions = _instructions(layout, steps[layout.instruction], n, where)
+    extras = _step_extras(steps, n, where)
+    return EpisodeArrays(eid, images, effector, target, action, instructions, encoding, width, height, extras)
 
+
+def _images(layout: Layout, steps: dict[str, np.ndarray], where: str) -> tuple[list[bytes], int, int]:
+    """Every step's encoded image, checked to decode at one size (the mapping's, else the first image's)."""
+    images = [bytes(b) for b in steps[layout.image]]
+    try:
         from PIL import Image
 
-        width, height = Image.open(io.BytesIO(first)).size
+        width, height = Image.open(io.BytesIO(images[0])).size
     except Exception as exc:  # PIL raises many types for bad bytes
         raise RejectError(STAGE, where, "step 0", Reason.DECODE_ERROR,
                           f"{layout.image}: not a decodable image: {exc}") from None
@@ -157,34 +166,40 @@ def episode_arrays(layout: Layout, cfg: RldsImportConfig, top: dict[str, Any], s
         except RejectError as exc:
             raise RejectError(STAGE, where, f"step {i}", exc.reject.reason,
                               f"{layout.image}: {exc.reject.message}") from None
-    encoding = _image_format(first)
+    return images, width, height
 
-    def vec(key: str, dims: list[int]) -> np.ndarray:
-        v = np.asarray(steps[key], np.float64)
-        if v.ndim != 2 or v.shape[0] != n:
-            raise RejectError(STAGE, where, "", Reason.BAD_FEATURE, f"{key}: shape {v.shape}, expected ({n}, d)")
-        v = v[:, dims]
-        bad = np.flatnonzero(~np.all(np.isfinite(v), axis=1))
-        if bad.size:
-            raise RejectError(STAGE, where, f"step {int(bad[0])}", Reason.NON_FINITE, f"{key} is NaN/inf")
-        return v
 
-    effector = vec(layout.effector, cfg.effector_dims)
-    target = vec(layout.target, cfg.effector_dims)
-    action = vec(layout.action, cfg.action_dims)
-    raw = steps[layout.instruction]
+def _step_vectors(steps: dict[str, np.ndarray], key: str, dims: list[int], n: int, where: str) -> np.ndarray:
+    """Feature `key`'s `dims` of every step as (n, len(dims)) float64, all finite."""
+    v = np.asarray(steps[key], np.float64)
+    if v.ndim != 2 or v.shape[0] != n:
+        raise RejectError(STAGE, where, "", Reason.BAD_FEATURE, f"{key}: shape {v.shape}, expected ({n}, d)")
+    v = v[:, dims]
+    bad = np.flatnonzero(~np.all(np.isfinite(v), axis=1))
+    if bad.size:
+        raise RejectError(STAGE, where, f"step {int(bad[0])}", Reason.NON_FINITE, f"{key} is NaN/inf")
+    return v
+
+
+def _instructions(layout: Layout, raw: Any, n: int, where: str) -> list[str]:
+    """Every step's instruction as text (int32 UTF-8 bytes or a string feature)."""
     instructions = []
     for i in range(n):
         if layout.instruction_bytes:
             instructions.append(instruction_text(raw[i], f"{where} step {i}"))
-        else:
-            value = raw[i]
-            try:
-                instructions.append(value.decode("utf-8") if isinstance(value, bytes) else str(value))
-            except UnicodeDecodeError as exc:
-                raise RejectError(STAGE, where, f"step {i}", Reason.BAD_FEATURE,
-                                  f"{layout.instruction}: not UTF-8: {exc}") from None
-    extras: dict[str, Any] = {}  # per-step values too, so a publish back to RLDS keeps them (imported_flags)
+            continue
+        value = raw[i]
+        try:
+            instructions.append(value.decode("utf-8") if isinstance(value, bytes) else str(value))
+        except UnicodeDecodeError as exc:
+            raise RejectError(STAGE, where, f"step {i}", Reason.BAD_FEATURE,
+                              f"{layout.instruction}: not UTF-8: {exc}") from None
+    return instructions
+
+
+def _step_extras(steps: dict[str, np.ndarray], n: int, where: str) -> dict[str, Any]:
+    """Reward and is_terminal, summarised and per step, so a publish back to RLDS keeps them (imported_flags)."""
+    extras: dict[str, Any] = {}
     if schema.RLDS_REWARD in steps:
         reward = np.asarray(steps[schema.RLDS_REWARD], np.float64).reshape(-1)
         if reward.shape != (n,):
@@ -202,4 +217,4 @@ def episode_arrays(layout: Layout, cfg: RldsImportConfig, top: dict[str, Any], s
                               f"{schema.RLDS_IS_TERMINAL}: {terminal.shape[0]} values for {n} steps")
         extras["is_terminal"] = bool(terminal[-1])
         extras[IMPORTED_TERMINAL] = terminal.tolist()
-    return EpisodeArrays(eid, images, effector, target, action, instructions, encoding, width, height, extras)
+    return extras
