@@ -8,8 +8,9 @@ loss is small or the step budget is spent) -> `ltdata eval` of the checkpoint on
 The trainer holds the last episode out as its validation split; it is evaluated too, apart.
 Target: >= 75 % success from the training seeds within the 10-minute budget.
 
-    python benchmarks/memorise.py [--quick] [--episodes 6] [--steps 800] [--image-size 64x36] [--channels 8,16,32,64]
-                                  [--d-model 64] [--workdir bench_out/memorise]
+    python benchmarks/memorise.py [--quick] [--episodes 6] [--steps 1500] [--stop-loss 0.003] [--image-size 64x36]
+                                  [--channels 8,16,32,64] [--d-model 64] [--lr-schedule constant|cosine]
+                                  [--workdir bench_out/memorise]
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ def train_config(args: argparse.Namespace, cache: Path):
     m.fusion_layers = 2
     m.head_width, m.head_bottleneck = 4 * args.d_model, args.d_model
     m.dropout = 0.0  # memorising: nothing to regularise
-    cfg.loader.augment = False
+    cfg.loader.augment = args.augment  # off by default: the same boards are evaluated
     cfg.loader.num_workers = 0  # epochs of a few batches: a worker process per epoch would cost more than the work
     cfg.loader.shuffle_buffer = 256
     cfg.loader.cache_dir = str(cache)  # decode each episode once
@@ -81,17 +82,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="3 episodes, 40 steps at 64x36: proves the chain runs")
     ap.add_argument("--episodes", type=int, default=6, help="oracle episodes (the last is the validation split)")
-    ap.add_argument("--steps", type=int, default=800)
+    ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--image-size", default="64x36", help="WIDTHxHEIGHT")
     ap.add_argument("--channels", default="8,16,32,64", help="conv pyramid widths (the paper: 32,64,128,256)")
     ap.add_argument("--d-model", type=int, default=64, help="token width (the paper: 128)")
     ap.add_argument("--token-levels", default="2,3,4", help="pyramid levels made visual tokens (the paper: 2,3,4)")
     ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default="cosine",
-                    help="cosine: the rate falls to 0 at --steps, so the fit settles instead of bouncing")
+    ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+                    help="cosine: the rate falls to 0 at --steps (measured: slower to a small loss here)")
     ap.add_argument("--warmup-steps", type=int, default=0)
-    ap.add_argument("--stop-loss", type=float, default=0.02, help="stop once the logged training loss is below this")
+    ap.add_argument("--augment", action="store_true", help="the loader's random crop and colour jitter")
+    ap.add_argument("--stop-loss", type=float, default=0.003, help="stop once the logged training loss is below this")
     ap.add_argument("--train-minutes", type=float, default=0.0, help="training wall-clock budget (0: none)")
     ap.add_argument("--max-steps", type=int, default=100, help="evaluation step limit per episode")
     ap.add_argument("--workers", type=int, default=2)
@@ -144,6 +146,7 @@ def main() -> None:
     print(json.dumps({"bench": "memorise", "episodes": args.episodes, "steps": meta["step"],
                       "image_size": args.image_size,
                       "d_model": args.d_model, "token_levels": args.token_levels, "lr_schedule": args.lr_schedule,
+                      "augment": args.augment,
                       "channels": args.channels, "first_train_loss": round(losses[0], 4),
                       "final_train_loss": round(losses[-1], 4), "lava_train_success": round(success["lava"][0], 3),
                       "oracle_train_success": round(success["oracle"][0], 3),

@@ -2,7 +2,7 @@
 
 One read task per episode, through `ltdata.load` (the one reader of both kinds), so each episode's
 video is opened once, by the worker that reads it. Ray Data's own ``ray.data.read_lerobot`` reads
-the LeRobot datasets ltdata publishes too (tests/test_executor_ray.py shows it); this one also
+the LeRobot datasets ltdata publishes too (tests/executor/test_executor_ray.py shows it); this one also
 reads stores and needs neither torchcodec nor LeRobot on the workers.
 """
 

@@ -41,7 +41,8 @@ def open_input(path: str | Path) -> Any:
 
     FFmpeg's logs go nowhere while decoding: a Python log callback (the one `av.logging.set_level` installs,
     as importing torchvision < 0.26 does, LeRobot 0.4.4's range) is called from FFmpeg's frame threads, which
-    then wait for the GIL that the decoding thread holds: a deadlock (seen in tests/test_publish_lerobot_interop.py)."""
+    then wait for the GIL that the decoding thread holds: a deadlock (seen in
+    tests/stages/publish/test_publish_lerobot_interop.py)."""
     av = pyav()
     av.logging.set_level(None)
     return av.open(str(path))

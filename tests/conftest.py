@@ -13,15 +13,8 @@ os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("USE_TF", "0")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-from ltdata.config import Pipeline, apply_overrides, load_pipeline  # noqa: E402
 from ltdata.sources.synthetic import SyntheticSpec, Truth, generate_corpus, write_synthetic_episode  # noqa: E402
-
-
-def small_pipeline(**overrides) -> Pipeline:
-    """The real pipeline at the synthetic corpus' 320x180 camera size."""
-    base = {"camera.width": 320, "camera.height": 180}
-    base.update(overrides)
-    return apply_overrides(load_pipeline("language_table_real"), base)
+from tests.support.pipelines import small_pipeline  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -74,28 +67,4 @@ def store_dir(base_store, tmp_path) -> Path:
     """A copy of `base_store` to edit."""
     dst = tmp_path / "store"
     shutil.copytree(base_store, dst)
-    return dst
-
-
-KEPT = ("keep1", "keep2")  # the episodes of `seed_store`
-
-
-@pytest.fixture(scope="module")
-def seed_store(tmp_path_factory) -> Path:
-    """A store holding two good episodes (`KEPT`), for the hostile-input ingest tests. Read-only:
-    `store` copies it."""
-    from ltdata.stages.ingest import ingest
-
-    root = tmp_path_factory.mktemp("seed")
-    for i, eid in enumerate(KEPT):
-        write_synthetic_episode(root / "raw", SyntheticSpec(episode_id=eid, duration_s=3.0, seed=20 + i))
-    ingest(root / "raw", root / "store", small_pipeline(), qa_plots=False)
-    return root / "store"
-
-
-@pytest.fixture
-def store(seed_store, tmp_path) -> Path:
-    """A copy of `seed_store` to ingest into (modules with a `store` of their own override this one)."""
-    dst = tmp_path / "store"
-    shutil.copytree(seed_store, dst)
     return dst

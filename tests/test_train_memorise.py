@@ -45,11 +45,12 @@ def _toy(steps: int, batch_size: int = 8, lr: float = 1e-3) -> TrainConfig:
 def trained(dataset, tmp_path_factory):
     """The toy LAVA fitted to the one training episode (the other is the fallback validation split), one
     full batch per step. Its loss first sits on a plateau (~1.30: the same action for every frame) and
-    falls once the model reads the frames (measured: 1.35 -> 0.21 in 100 steps at lr 5e-3; 1e-3 leaves
-    the plateau only at ~90 steps, and the 80 steps of batch 8 this test used to run ended on it, 0.9x)."""
+    falls once the model reads the frames (measured at lr 5e-3: 1.35, the fall from step ~65, 0.21 at
+    step 100, 0.18 at 120; at 1e-3 it leaves the plateau only at ~90 steps, and the 80 steps of batch 8
+    this test used to run ended on it: 1.36 -> 1.23)."""
     train_eps, _ = LeRobotDatasetInfo(dataset).split(0.05)
     out = tmp_path_factory.mktemp("run")
-    cfg = _toy(100, batch_size=sum(e.length for e in train_eps), lr=5e-3)
+    cfg = _toy(120, batch_size=sum(e.length for e in train_eps), lr=5e-3)
     cfg.loader.cache_dir = str(out / "frames")  # each step is an epoch: decode once
     return train(dataset, out / "run", cfg)
 
@@ -61,7 +62,7 @@ def test_training_loss_falls_and_eval_runs_the_checkpoint_at_the_dataset_rate(da
     losses = [r["train_loss"] for r in rows if r.get("train_loss") is not None]
     # one episode, one instruction: only the frames can take the loss off the plateau; a model that does
     # not read them (or reads frames that do not match the actions) stays at ~1.3
-    assert len(losses) == 10 and min(losses[-2:]) < 0.3 * losses[0], losses
+    assert len(losses) == 12 and min(losses[-2:]) < 0.3 * losses[0], losses
     policy = load_policy(run.checkpoint)
     assert policy.control_rate_hz == fps == 10
     rep = evaluate(EvalConfig(policy=str(run.checkpoint), families=("block2block",), episodes=2, max_steps=3,
