@@ -28,10 +28,23 @@ def open_encoder(path: Path, fps: int, width: int, height: int, codec: VideoCode
 
     os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole config at info level
     container = av.open(str(path), "w")
-    stream = container.add_stream(codec.encoder, rate=fps, options=codec.options())
+    stream = container.add_stream(codec.encoder, rate=fps, options={**codec.options(), **_encoder_threads(codec)})
     stream.width, stream.height, stream.pix_fmt = width, height, codec.pix_fmt
     stream.codec_context.time_base = Fraction(1, fps)
     return container, stream
+
+
+def _encoder_threads(codec: VideoCodec) -> dict[str, str]:
+    """Inside an executor's task, SVT-AV1 uses the cores the task may use (`executor.task_cpus`), not every
+    core of the node. Its bitstream does not depend on its level of parallelism (checked: lp=1, 2 and
+    auto give the same bytes), so this changes speed, never output. x264/x265 are left alone: their
+    output does depend on the thread count."""
+    from ...executor.base import task_cpus
+
+    cpus = task_cpus()
+    if codec.codec != "libsvtav1" or cpus is None:
+        return {}
+    return {"svtav1-params": f"lp={max(1, int(cpus))}"}
 
 
 class VideoPiece:

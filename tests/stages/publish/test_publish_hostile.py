@@ -265,6 +265,9 @@ class _FirstWorkerDies:
     def map_ordered(self, fn, items, *, timeout_s=0.0, on_failure=None, lookahead=0):
         yield from self.map_unordered(fn, items, timeout_s=timeout_s, on_failure=on_failure)
 
+    def check_paths(self, readable=(), writable=()):
+        """One machine: every path is where the stage sees it."""
+
 
 def test_a_lost_worker_rejects_its_store_episode_and_the_rest_is_published(store, tmp_path):  # noqa: F811
     report = publish(store.root, tmp_path / "ds", small_pipeline(), executor=_FirstWorkerDies())

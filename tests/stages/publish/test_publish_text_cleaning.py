@@ -48,7 +48,7 @@ def v1_store(store, tmp_path_factory) -> Path:  # noqa: F811
 def test_lerobot_dataset_checkpoint_and_runner_clean_with_the_store_spec(v1_store, tmp_path):
     from ltdata.policy.checkpoint import LavaPolicy, read_meta
     from ltdata.policy.train import train
-    from tests.test_train_loop import tiny_config
+    from tests.policy.test_train_loop import tiny_config
 
     spec = Store.open(v1_store).text_cleaning()
     publish(v1_store, tmp_path / "ds", _pipeline())

@@ -18,7 +18,7 @@ from ltdata.policy.train import train
 from .test_train_loader import toy_dataset  # noqa: F401  (module fixture)
 from .test_train_loop import tiny_config
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 class Payload:
