@@ -85,7 +85,8 @@ def _expect_frame(page, k: int) -> None:
 
 def _seek(page, frame: int) -> None:
     """From the frame on screen: whole seconds with Shift+arrows, single frames with arrows (30 fps video)."""
-    delta = frame - int(page.locator("#frame").get_attribute("data-frame"))
+    at = int(page.locator("#pos").inner_text().split()[1])  # the player's position ("frame N / M ..."): the
+    delta = frame - at  # image on screen may still be the one before it
     ahead = "ArrowRight" if delta > 0 else "ArrowLeft"
     seconds, frames = divmod(abs(delta), 30)
     if frames > 15:
@@ -168,6 +169,7 @@ def test_annotate_in_the_browser_then_join_and_publish(browser, tmp_path):
         expect(page.locator("#quota")).to_contain_text("short horizon: 2")
         expect(page.locator("#quota")).to_contain_text("medium horizon: 1")
         page.click("#labels tbody tr.mine:has-text('stop')")  # edit one's own label: its end, then its text
+        _expect_frame(page, 100)  # selecting a label shows its start (seek from there, not the frame before)
         _seek(page, 150)
         page.keyboard.press("]")
         expect(page.locator("#labels tbody tr.selected")).to_contain_text("100\u2013150")

@@ -74,10 +74,12 @@ async function openEpisode(id, pos) {  // the last episode asked for wins, howev
     `${id}  ·  ${fmtTime(S.ep.duration_s)}  ·  ${S.ep.n_frames} frames  ·  ${S.ep.n_steps} steps`;
   $('frame').dataset.frame = '-1';
   S.items = []; S.labels = [];
-  if (S.annotate) { await refreshLabels(); } else { await loadViewData(id); }
+  // the position is set before the labels appear: a label clicked (or a key pressed) as soon as they are
+  // on screen is never overridden by this episode's opening position
+  if (S.annotate) { show(Math.min(pos || 0, S.n - 1)); await refreshLabels(); } else { await loadViewData(id); }
   if (mine !== opening) return;
   markCurrentRow();
-  show(Math.min(pos || 0, S.n - 1));
+  if (!S.annotate) show(Math.min(pos || 0, S.n - 1));
   videoStatus();
   $('player').dataset.ready = id;
 }
@@ -94,7 +96,9 @@ function videoStatus() {
 }
 
 // ---------------------------------------------------------------- frames: one request at a time, the latest wins
-let wanted = -1, loading = false;
+// A failed request (a busy server, a proxy swapped in mid-seek) is tried again, up to 3 times, unless a newer
+// frame is wanted by then; only then does the player say so. The frame on screen never lags the position.
+let wanted = -1, loading = false, failures = 0;
 function requestFrame() {
   const img = $('frame');
   if (loading || wanted < 0 || +img.dataset.frame === wanted) return;
@@ -102,9 +106,14 @@ function requestFrame() {
   const k = wanted, url = `/api/episodes/${encodeURIComponent(S.ep.id)}/frames/${k}.jpg`;
   const probe = new Image();
   probe.onload = () => {
-    img.src = probe.src; img.dataset.frame = String(k); loading = false; drawOverlay(); requestFrame();
+    img.src = probe.src; img.dataset.frame = String(k); loading = false; failures = 0; drawOverlay(); requestFrame();
   };
-  probe.onerror = () => { loading = false; say(`frame ${k} could not be loaded`, true); };
+  probe.onerror = () => {
+    loading = false;
+    if (wanted !== k) { failures = 0; requestFrame(); return; }
+    if (++failures <= 3) { setTimeout(requestFrame, 200 * failures); return; }
+    failures = 0; say(`frame ${k} could not be loaded`, true);
+  };
   probe.src = url;
 }
 function show(pos) {
