@@ -10,7 +10,11 @@ Target: >= 75 % success from the training seeds within the 10-minute budget.
 
     python benchmarks/memorise.py [--quick] [--episodes 6] [--steps 1500] [--stop-loss 0.003] [--image-size 64x36]
                                   [--channels 8,16,32,64] [--d-model 64] [--lr-schedule constant|cosine]
-                                  [--workdir bench_out/memorise]
+                                  [--action-noise 0.003 --rollouts 4] [--workdir bench_out/memorise]
+
+--action-noise/--rollouts: DART-style demonstrations (`ltdata collect --sim --policy oracle --action-noise
+--rollouts`): each seed recorded `--rollouts` times, the arm executing the oracle's commands plus noise
+and the dataset holding the oracle's corrections; the evaluation seeds and instructions are the same.
 """
 
 from __future__ import annotations
@@ -30,14 +34,15 @@ TARGET = 0.75
 SEED = 0
 
 
-def build_dataset(workdir: Path, episodes: int, workers: int) -> Path:
+def build_dataset(workdir: Path, episodes: int, workers: int, action_noise: float = 0.0, rollouts: int = 1) -> Path:
     """Oracle block2block demonstrations through the whole chain, every episode in the train split."""
     from ltdata.executor import LocalExecutor
     from ltdata.sim.collect import CollectConfig
     from ltdata.sim.demonstrations import oracle_dataset
     from ltdata.sim.oracle_collect import OracleCollectConfig
 
-    cfg = OracleCollectConfig(("block2block",), episodes, recorder=CollectConfig(block_set="BLOCK_4", seed=SEED))
+    cfg = OracleCollectConfig(("block2block",), episodes, recorder=CollectConfig(block_set="BLOCK_4", seed=SEED),
+                              action_noise=action_noise, rollouts=rollouts)
     return oracle_dataset(workdir, cfg, executor=LocalExecutor(workers), overrides={"publish.validation_share": 0.0})
 
 
@@ -65,14 +70,16 @@ def train_config(args: argparse.Namespace, cache: Path):
 
 
 def eval_indices(dataset: Path) -> tuple[list[int], list[int]]:
-    """Evaluator episode indices of the trainer's train and validation episodes (from the sidecar's scene)."""
+    """Evaluator episode indices of the trainer's train and validation episodes (from the sidecar's scene);
+    a seed with a rollout in the train split is a training seed, held out only when none is."""
     from ltdata.formats import lerobot as lr
     from ltdata.policy.loader import LeRobotDatasetInfo
 
     side = lr.read_sidecar(dataset).to_pylist()
     index = [json.loads(r["source_sim"])["index"] for r in side]
     train, val = LeRobotDatasetInfo(dataset, "").split(0.05)
-    return sorted(index[e.index] for e in train), sorted(index[e.index] for e in val)
+    seen = {index[e.index] for e in train}
+    return sorted(seen), sorted({index[e.index] for e in val} - seen)
 
 
 def main() -> None:
@@ -96,6 +103,8 @@ def main() -> None:
     ap.add_argument("--stop-loss", type=float, default=0.003, help="stop once the logged training loss is below this")
     ap.add_argument("--train-minutes", type=float, default=0.0, help="training wall-clock budget (0: none)")
     ap.add_argument("--max-steps", type=int, default=100, help="evaluation step limit per episode")
+    ap.add_argument("--action-noise", type=float, default=0.0, help="std (m) of the executed commands' noise (0: off)")
+    ap.add_argument("--rollouts", type=int, default=1, help="recordings of each seed (needs --action-noise)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--workdir", type=Path, default=Path("bench_out/memorise"))
     ap.add_argument("--checkpoint", type=Path, help="evaluate this checkpoint of an earlier run in --workdir only")
@@ -107,7 +116,12 @@ def main() -> None:
     t_data = t_train = 0.0
     if args.checkpoint is None:
         shutil.rmtree(w / "train", ignore_errors=True)  # the data stages resume when up to date
-        dataset = build_dataset(w, args.episodes, args.workers)
+        if (w / "args.json").exists() and json.loads((w / "args.json").read_text()) != [args.action_noise,
+                                                                                          args.rollouts]:
+            shutil.rmtree(w, ignore_errors=True)  # other demonstrations: no stale episodes in the dataset
+        w.mkdir(parents=True, exist_ok=True)
+        (w / "args.json").write_text(json.dumps([args.action_noise, args.rollouts]))
+        dataset = build_dataset(w, args.episodes, args.workers, args.action_noise, args.rollouts)
         t_data = time.perf_counter() - t0
         t1 = time.perf_counter()
         run = train(dataset, w / "train", train_config(args, w / "cache"), on_row=lambda r: print(
@@ -119,7 +133,7 @@ def main() -> None:
         dataset, checkpoint = w / "lerobot", args.checkpoint
     meta = json.loads((checkpoint / "policy.json").read_text())
     train_idx, val_idx = eval_indices(dataset)
-    assert train_idx == list(range(len(train_idx))), train_idx  # the held-out episode is the last seed
+    assert set(train_idx) <= set(range(args.episodes)), train_idx  # the evaluator's seeds 0..episodes-1
     rows, success = [], {}
     t2 = time.perf_counter()
     for name, policy in (("random", "random"), ("oracle", "oracle"), ("lava", str(checkpoint))):
@@ -143,7 +157,8 @@ def main() -> None:
     cpu_min = sum(u.ru_utime + u.ru_stime for u in use) / 60  # what the work cost on a shared machine
     print(f"time: data {t_data:.0f} s, training {t_train:.0f} s, evaluation {t_eval:.0f} s, total {total:.0f} s "
           f"wall, {cpu_min:.1f} CPU minutes")
-    print(json.dumps({"bench": "memorise", "episodes": args.episodes, "steps": meta["step"],
+    print(json.dumps({"bench": "memorise", "episodes": args.episodes, "action_noise": args.action_noise,
+                      "rollouts": args.rollouts, "training_seeds": len(train_idx), "steps": meta["step"],
                       "image_size": args.image_size,
                       "d_model": args.d_model, "token_levels": args.token_levels, "lr_schedule": args.lr_schedule,
                       "augment": args.augment,

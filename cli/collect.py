@@ -28,8 +28,8 @@ from .common import (
 
 SIM_ONLY = ("minutes", "episode_minutes", "size", "latency", "jitter", "drop_rate", "labels", "noisy_share",
             "block_set", "workers", "executor", "ray_address", "as_json", "policy", "families", "episodes", "max_steps",
-            "keep_failures")
-ORACLE_ONLY = ("families", "episodes", "max_steps", "keep_failures")
+            "keep_failures", "action_noise", "rollouts")
+ORACLE_ONLY = ("families", "episodes", "max_steps", "keep_failures", "action_noise", "rollouts")
 PLAY_ONLY = ("minutes", "episode_minutes", "labels", "noisy_share")
 
 
@@ -167,6 +167,8 @@ def collect_command(
     episodes: int = typer.Option(10, help="Oracle: episodes per family."),
     max_steps: int = typer.Option(200, help="Oracle: control steps before an episode counts as failed."),
     keep_failures: bool = typer.Option(False, "--keep-failures", help="Oracle: label failed episodes too."),
+    action_noise: float = typer.Option(0.0, help="Oracle: std (m) of noise on each executed command (DART); 0: off."),
+    rollouts: int = typer.Option(1, help="Oracle: recordings of each episode's seed (needs --action-noise)."),
     seed: int = typer.Option(0, help="Everything (layouts, play, camera noise, labels) follows from it."),
     workers: int | None = workers_option("Episodes simulated in parallel."),
     executor: str | None = executor_option(),
@@ -183,6 +185,7 @@ def collect_command(
         raise LtdataError(f"unknown option(s) for --sim: {' '.join(ctx.args)}")
     require_extra("pybullet", "sim", "ltdata collect --sim")
     from ltdata.sim.collect import CollectConfig
+    from ltdata.sim.oracle_collect import OracleCollectConfig
 
     if policy not in ("play", "oracle"):
         raise LtdataError(f"--policy {policy!r}: choose play or oracle")
@@ -197,13 +200,11 @@ def collect_command(
                         block_set=block_set, seed=seed)
     ex = build_executor(executor, ray_address, workers)
     if policy == "oracle":
-        from ltdata.sim.oracle_collect import OracleCollectConfig
-
-        fams = tuple(parse_list(families))
-        oracle = OracleCollectConfig(fams, episodes, max_steps, keep_failures, recorder=cfg)
+        oracle = OracleCollectConfig(tuple(parse_list(families)), episodes, max_steps, keep_failures, recorder=cfg,
+                                     action_noise=action_noise, rollouts=rollouts)
         collect_oracle_sim(out_dir, oracle, ex, bool(as_json))
-        return
-    collect_sim(out_dir, cfg, ex, bool(as_json))
+    else:
+        collect_sim(out_dir, cfg, ex, bool(as_json))
 
 
 # Unknown flags are the robot recorder's: collect them for it.

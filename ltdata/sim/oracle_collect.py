@@ -14,6 +14,17 @@ between the reset (the recorded scene) and the first command. After success the 
 and the recorder runs `tail_s` longer; the label runs from the first frame to the first frame at
 least half a period after the success tick.
 
+Action noise (`action_noise`, DART-style, off by default): each command the arm executes is the
+oracle's plus zero-mean Gaussian noise (std `action_noise` m per axis), so the demonstration visits
+states slightly off the oracle's path, and what it teaches is the oracle's correction from each of
+them. The robot log's target is the *commanded* target: the chain of the oracle's own commands
+(so ingest's action k, the change of the commanded target, is the oracle's command given the
+observation of tick k), while the arm follows the executed target, logged beside it as
+`executed_target_x/_y` (a noisy actuator: the two drift apart by the summed noise). Such episodes
+are not replay-exact by design (the replay applies the oracle's commands, not the noisy ones):
+`ltdata replay` skips them. `rollouts` records each evaluator episode that many times (ids
+`...-e0000-r00`, ...), each with its own noise and camera draws.
+
 The robot log also carries every block's xy (`block<i>_x`, `block<i>_y`, i in the scene's block
 order): what `ltdata replay` compares with. The manifest's `extra.sim` holds seed, scene (a
 `Layout`), task and outcome; publish carries it into the dataset's sidecar (`source_sim`).
@@ -46,6 +57,7 @@ from .tasks import Task, check_families
 ORACLE_VERSION = 1
 ANNOTATOR = "sim-oracle"
 COMMAND_LOG_NS = 1000  # a command is logged this long after the tick whose state it answers
+EXECUTED_COLUMNS = ("executed_target_x", "executed_target_y")  # with action noise: the target the arm follows
 
 
 @dataclass(frozen=True)
@@ -60,6 +72,8 @@ class OracleCollectConfig:
     control_rate_hz: float = C.DEFAULT_CONTROL_RATE_HZ
     tail_s: float = 0.5  # recorded after the episode ends, the oracle holding still
     recorder: CollectConfig = CollectConfig()
+    action_noise: float = 0.0  # std (m, per axis) of the noise added to every executed command; 0: off
+    rollouts: int = 1  # recordings of each evaluator episode (with action noise: each its own noise)
 
     def validate(self) -> OracleCollectConfig:
         check_families(self.families)
@@ -69,13 +83,20 @@ class OracleCollectConfig:
             raise LtdataError(f"control rate {self.control_rate_hz:g} Hz unsupported; choose {sorted(C.SUBSTEPS)}")
         if self.tail_s < 1.0 / self.control_rate_hz:
             raise LtdataError(f"tail_s ({self.tail_s:g}) must be at least one control period")
+        if not 0.0 <= self.action_noise <= C.ACTION_LIMIT:
+            raise LtdataError(f"--action-noise {self.action_noise:g}: a std in metres from 0 (off) to the action "
+                              f"limit {C.ACTION_LIMIT:g}")
+        if self.rollouts < 1 or (self.rollouts > 1 and self.action_noise == 0):
+            raise LtdataError(f"--rollouts {self.rollouts}: at least 1, and more than 1 only with --action-noise "
+                              "(noise-free rollouts of a seed are the same demonstration)")
         self.recorder.validate()
         return self
 
     def plan(self) -> list[tuple[str, str, int]]:
         """(episode id, family, index) of every episode."""
-        s = self.recorder.seed
-        return [(f"oracle-s{s}-{fam}-e{i:04d}", fam, i) for fam in self.families for i in range(self.episodes)]
+        s, n = self.recorder.seed, self.rollouts
+        return [(f"oracle-s{s}-{fam}-e{i:04d}" + (f"-r{r:02d}" if n > 1 else ""), fam, i)
+                for fam in self.families for i in range(self.episodes) for r in range(n)]
 
 
 @dataclass(frozen=True)
@@ -136,8 +157,11 @@ def block_columns(i: int) -> tuple[str, str]:
 
 
 def _fingerprint(task: OracleTask) -> str:
-    cfg = task.config
-    return fingerprint({"oracle": asdict(cfg), "family": task.family, "index": task.index, "position": task.position,
+    cfg = asdict(task.config)
+    for key, off in (("action_noise", 0.0), ("rollouts", 1)):  # unchanged fingerprints of earlier collections
+        if cfg[key] == off:
+            del cfg[key]
+    return fingerprint({"oracle": cfg, "family": task.family, "index": task.index, "position": task.position,
                         "version": ORACLE_VERSION})
 
 
@@ -184,6 +208,7 @@ class _Drive:
     """How the oracle's drive went: its actions, the tick that ended it, the substeps recorded."""
 
     actions: list[list[float]] = field(default_factory=list)
+    executed: list[list[float]] = field(default_factory=list)  # with action noise: the commands executed
     success: bool = False
     end_tick: int = -1
     substeps: int = 0
@@ -209,7 +234,7 @@ def record_oracle_episode(task: OracleTask) -> OracleEpisode:
                               prompts=[instruction], time_unit="ns") as writer:
             recording = Recording(writer, rec, host_times(clock.epoch_ns, clock.limit), clock.sample(rec.robot_hz),
                                   len(env.blocks), cam_rng)
-            drive = _drive(env, bound, recording, clock, cfg)
+            drive = _drive(env, bound, recording, clock, cfg, _noise_rng(task))
             sim = _sim_metadata(task, seed, env, scene, recording, clock, drive)
             result = _write_oracle_episode(task, fp, env, recording, clock, drive, sim)
     finally:
@@ -217,11 +242,24 @@ def record_oracle_episode(task: OracleTask) -> OracleEpisode:
     return OracleEpisode(**result, wall_s=time.perf_counter() - t_wall)
 
 
-def _drive(env: LanguageTableEnv, bound: Task, rec: Recording, clock: _Clock,
-           cfg: OracleCollectConfig) -> _Drive:
+def _noise_rng(task: OracleTask) -> np.random.Generator | None:
+    """The episode's action-noise draws (None when off): its own stream, apart from the camera's."""
+    if task.config.action_noise == 0:
+        return None
+    return np.random.default_rng(np.random.SeedSequence([task.config.recorder.seed, 2 << 16, task.position]))
+
+
+def _executed_columns(state) -> dict[str, float]:
+    return dict(zip(EXECUTED_COLUMNS, (float(v) for v in state.target_xy)))
+
+
+def _drive(env: LanguageTableEnv, bound: Task, rec: Recording, clock: _Clock, cfg: OracleCollectConfig,
+           noise: np.random.Generator | None) -> _Drive:
     """Step the world substep by substep, the oracle commanding at each tick until success or
-    `max_steps`, then `tail` substeps more with the oracle holding still."""
+    `max_steps`, then `tail` substeps more with the oracle holding still. With `noise`, the arm
+    executes the oracle's command plus noise and the log's target is the oracle's command chain."""
     drive = _Drive()
+    commanded = None if noise is None else np.array(env.state().target_xy, float)
     stop_at = clock.limit - 1
     s = 0
     while True:
@@ -231,20 +269,29 @@ def _drive(env: LanguageTableEnv, bound: Task, rec: Recording, clock: _Clock,
         tick, rem = divmod(s - clock.first_tick, clock.per_step)
         cols = {c: float(v) for i in range(len(env.blocks)) for c, v in zip(block_columns(i), state.block_xy[i])}
         cols.update(joint_columns(env))
+        if noise is not None:
+            cols.update(_executed_columns(state))
         if rec.sample[s]:  # ticks are samples too (whole multiples of 10 ms)
-            rec.log(s, state, cols)
+            rec.log(s, state, cols, target=commanded)
         if drive.end_tick < 0 and s >= clock.first_tick and rem == 0:
             drive.success = bool(bound.success(state))
             if drive.success or tick >= cfg.max_steps:
                 drive.end_tick = tick
                 stop_at = s + clock.tail
-            else:
+            else:  # the oracle's command from the state the arm is in: the demonstration's action
                 nxt = next_target(bound, state, cfg.control_rate_hz)
                 action = np.clip(nxt - state.target_xy, -C.ACTION_LIMIT, C.ACTION_LIMIT)
                 drive.actions.append(action.tolist())
-                env.command(action)
+                if noise is None:
+                    env.command(action)
+                else:
+                    executed = action + noise.normal(0.0, cfg.action_noise, 2)
+                    drive.executed.append(executed.tolist())
+                    commanded = commanded + action
+                    env.command(executed)
+                    cols.update(_executed_columns(env.state()))
                 state = env.state()
-                rec.log(s, state, cols, after_ns=COMMAND_LOG_NS)
+                rec.log(s, state, cols, after_ns=COMMAND_LOG_NS, target=commanded)
         rec.end_substep(env, s, state)
         if s >= stop_at:
             drive.substeps = s + 1
@@ -265,6 +312,7 @@ def _sim_metadata(task: OracleTask, seed: int, env: LanguageTableEnv, scene: Lay
         "block_columns": [list(block_columns(i)) for i in range(len(env.blocks))],
         "success": drive.success, "end_ns": int(substep_ns[clock.first_tick + drive.end_tick * clock.per_step]),
         "steps": len(drive.actions),
+        **({"action_noise": task.config.action_noise} if task.config.action_noise else {}),
     }
 
 
@@ -290,7 +338,8 @@ def _write_oracle_episode(task: OracleTask, fp: str, env: LanguageTableEnv, rec:
         "episode_id": task.episode_id, "blocks": list(env.blocks), "latency_s": cfg.recorder.latency_s,
         "jitter_s": cfg.recorder.jitter_s, "drop_rate": cfg.recorder.drop_rate, "time_step_s": C.TIME_STEP,
         "epoch_ns": clock.epoch_ns, "first_tick_substep": clock.first_tick, "substeps_per_step": clock.per_step,
-        "oracle_actions": drive.actions, "sim": sim, "prompts": [], "behaviours": [], "labels": label_truth,
+        "oracle_actions": drive.actions, **({"executed_actions": drive.executed} if cfg.action_noise else {}),
+        "sim": sim, "prompts": [], "behaviours": [], "labels": label_truth,
     })
     label_file = task.out / LABELS_DIR / f"{task.episode_id}.csv"
     if labelled:

@@ -99,10 +99,12 @@ class Recording:
         self.block_xy, self.block_yaw = np.zeros((n, blocks, 2)), np.zeros((n, blocks))
         self.effector, self.target = np.zeros((n, 2)), np.zeros((n, 2))
 
-    def log(self, s: int, state: SimState, columns: dict[str, float], after_ns: int = 0) -> None:
-        """A robot-log row for substep `s` (`after_ns` later on the host clock)."""
-        self.writer.add_robot_sample(int(self.substep_ns[s]) + after_ns, state.effector_xy, state.target_xy,
-                                     **columns)
+    def log(self, s: int, state: SimState, columns: dict[str, float], after_ns: int = 0,
+            target: np.ndarray | None = None) -> None:
+        """A robot-log row for substep `s` (`after_ns` later on the host clock); `target`: the commanded
+        target to log when it is not the one the arm executes (oracle collection with action noise)."""
+        self.writer.add_robot_sample(int(self.substep_ns[s]) + after_ns, state.effector_xy,
+                                     state.target_xy if target is None else target, **columns)
 
     def end_substep(self, env: LanguageTableEnv, s: int, state: SimState) -> None:
         """Keep substep `s`'s final state as ground truth and capture its camera frame."""

@@ -156,6 +156,10 @@ def replay_episode(job: _Job) -> ReplayEpisode:
     if sim is None:
         res.skipped = "no simulated scene in its provenance (not an oracle collection)"
         return res
+    if sim.get("action_noise"):
+        res.skipped = (f"collected with action noise ({sim['action_noise']:g} m): the arm executed noisy commands, "
+                       "the dataset holds the oracle's, so it does not replay exactly by design")
+        return res
     if not sim["scene_ns"] <= job.first_tick_ns < sim["first_command_ns"]:
         res.skipped = "does not start at the recorded scene (first step outside the still lead-in)"
         return res

@@ -49,6 +49,14 @@ def test_actions_one_tick_late_are_caught(dataset):
         assert bad.max_block_error_m > 100 * max(good.max_block_error_m, 1e-5)
 
 
+def test_noisy_demonstrations_are_skipped_with_the_reason(dataset):
+    """An episode collected with action noise holds the oracle's commands, not the executed ones: not replayed."""
+    _, jobs = load_jobs(dataset, 1)
+    res = replay_episode(replace(jobs[0], sim={**jobs[0].sim, "action_noise": 0.003}))
+    assert res.skipped and "action noise" in res.skipped and not res.agrees
+    assert replay_episode(jobs[0]).skipped is None
+
+
 def test_replay_cli(dataset, tmp_path):
     from cli.main import app
 

@@ -125,3 +125,54 @@ def test_bad_settings_are_refused(tmp_path):
     assert res.exit_code == 2 and "--families" in res.output
     res = CliRunner().invoke(app, ["collect", "--sim", "--policy", "nope", "--out", str(tmp_path)])
     assert res.exit_code == 2
+    res = CliRunner().invoke(app, ["collect", "--sim", "--action-noise", "0.003", "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "--action-noise" in res.output  # an oracle option, not play's
+    res = CliRunner().invoke(app, ["collect", "--sim", "--policy", "oracle", "--rollouts", "2", "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "--rollouts 2" in res.output  # repeats without noise: the same demonstration
+
+
+def test_action_noise_moves_the_arm_off_path_and_labels_the_oracles_corrections(collected, tmp_path):
+    """DART-style noise: the arm executes noisy commands (another path than the noise-free demonstration),
+    while the robot log's commanded target, so ingest's action k, is the oracle's command from the
+    (perturbed) state of tick k, and the executed target is logged beside it."""
+    from dataclasses import replace
+
+    from ltdata.sim.oracle import next_target
+    from ltdata.sim.state import SimState
+
+    cfg = replace(CFG, families=("block2block",), action_noise=0.004, rollouts=2)
+    out = tmp_path / "sim"
+    report = collect_oracle(out, cfg)
+    assert [e.episode_id for e in report.episodes] == [f"oracle-s5-block2block-e0000-r0{r}" for r in range(2)]
+    ep = out / RAW_DIR / report.episodes[0].episode_id
+    meta, truth, clean = json.loads((ep / "truth.json").read_text()), CollectTruth.load(ep), CollectTruth.load(
+        _episode(collected, "block2block"))
+    labels, executed = np.asarray(meta["oracle_actions"]), np.asarray(meta["executed_actions"])
+    assert meta["sim"]["action_noise"] == 0.004 and labels.shape == executed.shape
+    assert 0.002 < np.std(executed - labels) < 0.006  # the noise, drawn per command
+    n = min(len(truth.target), len(clean.target))
+    assert np.abs(truth.target[:n] - clean.target[:n]).max() > 0.003  # another executed path
+    env = LanguageTableEnv(EnvConfig("BLOCK_4", 10.0, None, "none", mode="parity"))
+    try:
+        env.reset(seed=episode_seed(5, "block2block", 0), options={"family": "block2block"})
+        task, blocks = env.task, env.blocks
+    finally:
+        env.close()
+    first, per = meta["first_tick_substep"], meta["substeps_per_step"]
+    for k, label in enumerate(labels):  # each label: the oracle's command from the state the arm was in
+        s = first + k * per
+        state = SimState(blocks, truth.block_xy[s], truth.block_yaw[s], truth.effector[s], truth.target[s - 1])
+        want = np.clip(next_target(task, state, 10.0) - state.target_xy, -0.1, 0.1)
+        np.testing.assert_allclose(label, want, atol=1e-12)
+        np.testing.assert_allclose(truth.target[s] - truth.target[s - 1], executed[k], atol=1e-12)
+    pipe = apply_overrides(load_pipeline("language_table_sim"), {"camera.latency": LATENCY})
+    ingest(out / RAW_DIR, tmp_path / "store", pipe, qa_plots=False)
+    steps = Store.open(tmp_path / "store").steps(ep.name)
+    actions = np.stack(steps.column("action").to_numpy(zero_copy_only=False))
+    np.testing.assert_allclose(actions[: len(labels)], labels, atol=1e-12)  # the dataset's actions: the labels
+    log = pq.read_table(ep / "robot.parquet")
+    ticks = np.isin(log.column("time").to_numpy(), truth.substep_ns[first::per])
+    np.testing.assert_allclose(log.column("executed_target_x").to_numpy()[ticks][: len(labels)],
+                               truth.target[first - 1::per, 0][: len(labels)], atol=1e-12)
+    with pytest.raises(LtdataError, match="--rollouts"):
+        replace(CFG, rollouts=2).validate()
