@@ -204,7 +204,7 @@ def _alive(pid: int) -> bool:
 
 
 def _kill_parent_and_wait(proc: subprocess.Popen, ready: callable) -> None:
-    deadline = time.time() + 25
+    deadline = time.time() + 45  # a deadline, not the usual wait (1-12 s: spawned workers import TensorFlow)
     workers: set[int] = set()
     while time.time() < deadline and (len(workers) < 2 or not ready()):
         workers = _children(proc.pid)
