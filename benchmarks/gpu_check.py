@@ -6,12 +6,14 @@ success; ends with learning_check's JSON line (device "cuda").
 
     python benchmarks/gpu_check.py [--minutes 5] [--episodes 400] [--workers 14] [--workdir bench_out/gpu]
 
-Without CUDA it says so and exits 2 (the CPU version is benchmarks/learning_check.py).
+Without CUDA it says so, prints its JSON line with met false and exits 2 (the CPU version is
+benchmarks/learning_check.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -29,6 +31,7 @@ def main() -> None:
 
     if not torch.cuda.is_available():
         print("gpu_check: no CUDA device here; run benchmarks/learning_check.py for the CPU check", file=sys.stderr)
+        print(json.dumps({"bench": "gpu_check", "device": None, "reason": "no CUDA device", "met": False}))
         raise SystemExit(2)
     print(f"device: {torch.cuda.get_device_name(0)}", flush=True)
     import learning_check

@@ -16,7 +16,6 @@ import pytest
 from ltdata import schema
 from ltdata.formats import lerobot as lerobot_fmt
 from ltdata.frames import Resize, read_frames
-from ltdata.stages.ingest import ingest
 from ltdata.stages.publish import publish
 from ltdata.store import SEGMENT_SCHEMA, Store
 from tests.support.pipelines import small_pipeline
@@ -46,10 +45,10 @@ def overlapping_spans(store: Store, per_run: int = 2, length: int = 8) -> list[t
 
 
 @pytest.fixture(scope="module")
-def store(raw_corpus, tmp_path_factory) -> Store:
-    raw, _ = raw_corpus
+def store(base_store, tmp_path_factory) -> Store:
+    """The shared ingested store (conftest's `base_store`), copied, with overlapping segments joined on."""
     root = tmp_path_factory.mktemp("pub") / "store"
-    ingest(raw, root, small_pipeline(), qa_plots=False)
+    shutil.copytree(base_store, root)
     st = Store.open(root)
     write_segments(st, overlapping_spans(st))
     return st
