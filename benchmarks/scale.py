@@ -5,12 +5,15 @@ started and its workers warm before it is timed; the local executor starts its w
 every pass of a stage, as it does in a real run):
   ingest --camera-latency auto   (decode-heavy: every frame of every video is decoded once)
   publish --format lerobot        (encode-heavy: every published frame is encoded once)
-through the local executor with 1 and 2 workers and Ray with 2 and 1 CPUs. Targets: Ray with 2
-CPUs within 1.25x of local with 2 workers (the overhead budget on this 2-core machine) and Ray
-2 CPUs >= 1.7x faster than Ray 1 CPU (scaling). From the one-worker run: video seconds per CPU
-second of each stage; from the 2-worker run: the parent's own CPU seconds per video second (its
-serial share) and the workers' peak resident set (what a task's memory reservation covers); these
-give the core-hours and wall-time rows for the paper's 2.7k collect hours.
+through the local executor with 1 and 2 workers and Ray with 2 and 1 CPUs, each Ray instance on a
+node of that many cores (the benchmark's processes confined to them with `sched_setaffinity`: a
+1-CPU task's codec helper threads would otherwise borrow the idle second core, ~1.6 cores busy,
+and hide the scaling). Targets: Ray with 2 CPUs within 1.25x of local with 2 workers (the
+overhead budget on this 2-core machine) and Ray 2 CPUs >= 1.7x faster than Ray 1 CPU (scaling).
+From the one-worker run: video seconds per CPU second of each stage; from the 2-worker run: the
+parent's own CPU seconds per video second (its serial share) and the workers' peak resident set
+(what a task's memory reservation covers); these give the core-hours and wall-time rows for the
+paper's 2.7k collect hours.
 
     python benchmarks/scale.py [--quick] [--workdir bench_out/scale]
 """
@@ -109,6 +112,8 @@ def ray_runs(raw: Path, work: Path, cpus: int, eval_episodes: int) -> dict[str, 
 
     from ltdata.executor.ray import RayExecutor
 
+    every_core = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, sorted(every_core)[:cpus])  # a node of `cpus` cores: Ray's processes inherit it
     ex = RayExecutor("local", num_cpus=cpus)
     try:
         _warm(ex)
@@ -116,6 +121,7 @@ def ray_runs(raw: Path, work: Path, cpus: int, eval_episodes: int) -> dict[str, 
         return stage_runs(raw, work, ex, f"ray{cpus}", eval_episodes)
     finally:
         ray.shutdown()
+        os.sched_setaffinity(0, every_core)
 
 
 def sizing(video_s: float, one: dict[str, tuple[float, ...]], two: dict[str, tuple[float, ...]]) -> list[tuple]:
