@@ -17,6 +17,15 @@ GRAVITY = -9.8
 # Control rate -> physics substeps per control step.
 SUBSTEPS = {10.0: 24, 5.0: 48}
 DEFAULT_CONTROL_RATE_HZ = 10.0
+
+
+def lead_in_substeps(control_rate_hz: float) -> int:
+    """Substeps between a reset and the first command: half a control period. Oracle collection records
+    them (its ticks then sit on whole control periods of the host clock, after the first frames) and the
+    evaluator waits as long, so a policy starts from the very state its demonstrations start from."""
+    return SUBSTEPS[float(control_rate_hz)] // 2
+
+
 ACTION_LIMIT = 0.1  # the action space: each component in [-0.1, 0.1] metres
 ENV_MODES = ("parity", "ltdata")  # parity: as the public env (reward 100, actions not clipped)
 GOAL_REWARD = {"parity": 100.0, "ltdata": 1.0}

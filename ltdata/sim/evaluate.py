@@ -201,13 +201,22 @@ def _share_cpu_threads(cpus: float) -> None:
     torch.set_num_threads(max(1, int(cpus)))
 
 
+def start_episode(env: LanguageTableEnv, seed: int, family: str) -> dict[str, np.ndarray]:
+    """Reset to the seeded episode and let the world run the lead-in an oracle demonstration of that seed
+    records before its first command (`C.lead_in_substeps`); the observation the policy starts from."""
+    env.reset(seed=seed, options={"family": family})
+    for _ in range(C.lead_in_substeps(env.control_rate_hz)):
+        env.substep()
+    return env.observation()
+
+
 @task_resources(num_cpus=1, memory_mb=1024)  # one env and one policy, batch-1 inference (docs/scale.md)
 def run_episode(job: EpisodeJob) -> EvalEpisode:
     """One seeded episode: reset, act until success or max_steps."""
     cfg = job.config
     env, policy = _worker_setup(cfg, job.seed, job.factory)
     check_policy(policy, env)
-    obs, info = env.reset(seed=job.seed, options={"family": job.family})
+    obs = start_episode(env, job.seed, job.family)
     start = env.state()
     shortest = env.task.shortest_path(start)
     policy.reset(env.instruction)

@@ -190,7 +190,7 @@ class _Clock:
     def of(cls, task: OracleTask, cam_rng: np.random.Generator) -> _Clock:
         cfg, rec = task.config, task.config.recorder
         per_step = C.SUBSTEPS[cfg.control_rate_hz]
-        first_tick = per_step // 2
+        first_tick = C.lead_in_substeps(cfg.control_rate_hz)
         epoch = (rec.epoch_ns + task.position * 10**12 + int(cam_rng.integers(0, 1000)) * 10**9
                  - int(round(first_tick * C.TIME_STEP * 1e9)))
         tail = int(round(cfg.tail_s / C.TIME_STEP))

@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from ltdata.sim.collect import CollectConfig
+from ltdata.sim.collect import RAW_DIR, CollectConfig
 from ltdata.sim.demonstrations import oracle_dataset
+from ltdata.sim.env import EnvConfig, LanguageTableEnv
+from ltdata.sim.evaluate import start_episode
 from ltdata.sim.oracle_collect import OracleCollectConfig
+from ltdata.sim.recorder import TRUTH_ARRAYS
 from ltdata.sim.replay import load_jobs, replay_dataset, replay_episode, replay_png
 
 LATENCY = 0.08
@@ -47,6 +50,27 @@ def test_actions_one_tick_late_are_caught(dataset):
         assert bad.max_target_error_m > 5e-3  # a whole step of the commanded path
         good = replay_episode(job)
         assert bad.max_block_error_m > 100 * max(good.max_block_error_m, 1e-5)
+
+
+def test_the_evaluator_starts_where_the_demonstrations_start(dataset):
+    """`ltdata eval` on a demonstration's seed poses the policy the exact state of the demonstration's first
+    step (the recorder's float64 ground truth at that tick), after the same lead-in: evaluating on the
+    training seeds means the same start. The reset state alone differs (the lead-in moves the world by um)."""
+    _, jobs = load_jobs(dataset, None)
+    for job in jobs:
+        truth = np.load(dataset.parent / "sim" / RAW_DIR / job.source / TRUTH_ARRAYS)
+        first = int(np.searchsorted(truth["substep_ns"], job.first_tick_ns))
+        assert truth["substep_ns"][first] == job.first_tick_ns and first > 0
+        env = LanguageTableEnv(EnvConfig(job.sim["block_set"], float(job.fps), None, "none", mode=job.sim["mode"]))
+        try:
+            start_episode(env, job.sim["seed"], job.sim["family"])
+            s = env.state()
+        finally:
+            env.close()
+        for name, now in (("effector", s.effector_xy), ("block_xy", s.block_xy), ("block_yaw", s.block_yaw)):
+            np.testing.assert_allclose(now, truth[name][first], rtol=0, atol=1e-12, err_msg=name)
+        moved = [np.abs(truth[k][first] - truth[k][0]).max() for k in ("effector", "block_xy", "block_yaw")]
+        assert max(moved) > 1e-9  # so starting at the reset state would have failed this test
 
 
 def test_noisy_demonstrations_are_skipped_with_the_reason(dataset):
