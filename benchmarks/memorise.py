@@ -82,6 +82,12 @@ def eval_indices(dataset: Path) -> tuple[list[int], list[int]]:
     return sorted(seen), sorted({index[e.index] for e in val} - seen)
 
 
+def cpu_minutes() -> float:
+    """CPU minutes of this process and its finished children: what the work cost on a shared machine."""
+    use = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    return sum(u.ru_utime + u.ru_stime for u in use) / 60
+
+
 def main() -> None:
     from ltdata.policy.train import train
     from ltdata.sim.evaluate import EvalConfig, evaluate
@@ -105,6 +111,8 @@ def main() -> None:
     ap.add_argument("--max-steps", type=int, default=100, help="evaluation step limit per episode")
     ap.add_argument("--action-noise", type=float, default=0.0, help="std (m) of the executed commands' noise (0: off)")
     ap.add_argument("--rollouts", type=int, default=1, help="recordings of each seed (needs --action-noise)")
+    ap.add_argument("--delays", default="0,1,3,6,12,24",
+                    help="robustness: evaluate LAVA again with its first action delayed by these substeps ('' = skip)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--workdir", type=Path, default=Path("bench_out/memorise"))
     ap.add_argument("--checkpoint", type=Path, help="evaluate this checkpoint of an earlier run in --workdir only")
@@ -136,15 +144,23 @@ def main() -> None:
     assert set(train_idx) <= set(range(args.episodes)), train_idx  # the evaluator's seeds 0..episodes-1
     rows, success = [], {}
     t2 = time.perf_counter()
-    for name, policy in (("random", "random"), ("oracle", "oracle"), ("lava", str(checkpoint))):
+
+    def wins_of(policy: str, delay: int = 0) -> list[bool]:
         rep = evaluate(EvalConfig(policy=policy, families=("block2block",), episodes=args.episodes,
                                   max_steps=args.max_steps, seed=SEED, block_set="BLOCK_4", workers=args.workers,
-                                  control_rate_hz=meta["control_rate_hz"]))
-        wins = [e.success for e in rep.episodes]
+                                  control_rate_hz=meta["control_rate_hz"], start_delay_substeps=delay))
+        return [e.success for e in rep.episodes]
+
+    wins: list[bool] = []
+    for name, policy in (("random", "random"), ("oracle", "oracle"), ("lava", str(checkpoint))):
+        wins = wins_of(policy)
         success[name] = (sum(wins[i] for i in train_idx) / len(train_idx), [wins[i] for i in val_idx])
         rows.append((name, f"{success[name][0]:.0%} ({sum(wins[i] for i in train_idx)}/{len(train_idx)})",
                      " ".join("yes" if v else "no" for v in success[name][1]) or "-"))
     t_eval = time.perf_counter() - t2
+    total, cpu_min = time.perf_counter() - t0, cpu_minutes()  # the check's budget: data, training, evaluation
+    delays = [int(d) for d in args.delays.split(",") if d.strip()]
+    by_delay = {d: [(wins_of(str(checkpoint), d) if d else wins)[i] for i in train_idx] for d in delays}  # 0: lava's
     metrics = [json.loads(x) for x in (w / "train" / "metrics.jsonl").read_text().splitlines() if x.strip()]
     losses = [r["train_loss"] for r in metrics if r.get("train_loss") is not None]
     print_table(f"memorisation: {len(train_idx)} training seeds (+{len(val_idx)} held out), {meta['step']} steps at "
@@ -152,11 +168,16 @@ def main() -> None:
                 f"final train loss {losses[-1]:.4f}",
                 rows,
                 ("policy", "success on the training seeds", "held-out seed"))
-    total = time.perf_counter() - t0
-    use = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
-    cpu_min = sum(u.ru_utime + u.ru_stime for u in use) / 60  # what the work cost on a shared machine
+    if by_delay:
+        print_table("robustness: LAVA on the training seeds, the first action delayed by N physics substeps "
+                    "(the world moves by micrometres)",
+                    [(d, " ".join("Y" if w else "." for w in v), f"{sum(v) / len(v):.0%}")
+                     for d, v in by_delay.items()],
+                    ("delay (substeps)", "seeds " + " ".join(str(i) for i in train_idx), "success"))
+    perturbed = [w for v in by_delay.values() for w in v]
     print(f"time: data {t_data:.0f} s, training {t_train:.0f} s, evaluation {t_eval:.0f} s, total {total:.0f} s "
-          f"wall, {cpu_min:.1f} CPU minutes")
+          f"wall, {cpu_min:.1f} CPU minutes (the robustness evaluations after it: "
+          f"{cpu_minutes() - cpu_min:.1f} CPU minutes more)")
     print(json.dumps({"bench": "memorise", "episodes": args.episodes, "action_noise": args.action_noise,
                       "rollouts": args.rollouts, "training_seeds": len(train_idx), "steps": meta["step"],
                       "image_size": args.image_size,
@@ -166,7 +187,10 @@ def main() -> None:
                       "final_train_loss": round(losses[-1], 4), "lava_train_success": round(success["lava"][0], 3),
                       "oracle_train_success": round(success["oracle"][0], 3),
                       "random_train_success": round(success["random"][0], 3),
-                      "lava_heldout_success": success["lava"][1], "minutes": round(total / 60, 2),
+                      "lava_heldout_success": success["lava"][1],
+                      "lava_train_success_by_delay": {d: round(sum(v) / len(v), 3) for d, v in by_delay.items()},
+                      "lava_train_success_perturbed": round(sum(perturbed) / len(perturbed), 3) if perturbed else None,
+                      "minutes": round(total / 60, 2),
                       "cpu_minutes": round(cpu_min, 2),
                       "target": f"lava success on the training seeds >= {TARGET:.0%} within 10 CPU minutes",
                       "met": bool(success["lava"][0] >= TARGET and cpu_min <= 10)}))

@@ -48,6 +48,7 @@ class EvalConfig:
     video_dir: str | None = None  # MP4s of the first `videos` episodes per family go here
     videos: int = 1
     device: str = "cpu"
+    start_delay_substeps: int = 0  # physics substeps more before the first action: a um-scale start perturbation
 
 
 @dataclass(frozen=True)
@@ -201,11 +202,12 @@ def _share_cpu_threads(cpus: float) -> None:
     torch.set_num_threads(max(1, int(cpus)))
 
 
-def start_episode(env: LanguageTableEnv, seed: int, family: str) -> dict[str, np.ndarray]:
+def start_episode(env: LanguageTableEnv, seed: int, family: str, delay_substeps: int = 0) -> dict[str, np.ndarray]:
     """Reset to the seeded episode and let the world run the lead-in an oracle demonstration of that seed
-    records before its first command (`C.lead_in_substeps`); the observation the policy starts from."""
+    records before its first command (`C.lead_in_substeps`), `delay_substeps` more (a robustness check's
+    perturbation); the observation the policy starts from."""
     env.reset(seed=seed, options={"family": family})
-    for _ in range(C.lead_in_substeps(env.control_rate_hz)):
+    for _ in range(C.lead_in_substeps(env.control_rate_hz) + delay_substeps):
         env.substep()
     return env.observation()
 
@@ -216,7 +218,7 @@ def run_episode(job: EpisodeJob) -> EvalEpisode:
     cfg = job.config
     env, policy = _worker_setup(cfg, job.seed, job.factory)
     check_policy(policy, env)
-    obs = start_episode(env, job.seed, job.family)
+    obs = start_episode(env, job.seed, job.family, cfg.start_delay_substeps)
     start = env.state()
     shortest = env.task.shortest_path(start)
     policy.reset(env.instruction)
@@ -260,6 +262,8 @@ def evaluate(cfg: EvalConfig, progress: Callable[[EvalEpisode], None] | None = N
     families = check_families(cfg.families)
     if cfg.episodes < 1 or cfg.max_steps < 1:
         raise LtdataError("--episodes and --max-steps must be at least 1")
+    if cfg.start_delay_substeps < 0:
+        raise LtdataError(f"start_delay_substeps must be >= 0, not {cfg.start_delay_substeps}")
     if policy_factory is None and cfg.policy not in BUILTIN_POLICIES:
         # Fail early and clearly (rate, keys, image size) before any worker starts.
         env, policy = _worker_setup(cfg, 0, None)

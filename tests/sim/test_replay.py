@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from ltdata.errors import LtdataError
 from ltdata.sim.collect import RAW_DIR, CollectConfig
 from ltdata.sim.demonstrations import oracle_dataset
 from ltdata.sim.env import EnvConfig, LanguageTableEnv
-from ltdata.sim.evaluate import start_episode
+from ltdata.sim.evaluate import EvalConfig, evaluate, start_episode
 from ltdata.sim.oracle_collect import OracleCollectConfig
 from ltdata.sim.recorder import TRUTH_ARRAYS
 from ltdata.sim.replay import load_jobs, replay_dataset, replay_episode, replay_png
@@ -71,6 +72,16 @@ def test_the_evaluator_starts_where_the_demonstrations_start(dataset):
             np.testing.assert_allclose(now, truth[name][first], rtol=0, atol=1e-12, err_msg=name)
         moved = [np.abs(truth[k][first] - truth[k][0]).max() for k in ("effector", "block_xy", "block_yaw")]
         assert max(moved) > 1e-9  # so starting at the reset state would have failed this test
+        try:  # a robustness check's delayed start: the same uncommanded world 3 substeps later (um apart)
+            start_episode(env := LanguageTableEnv(env.config), job.sim["seed"], job.sim["family"], delay_substeps=3)
+            later = env.state()
+        finally:
+            env.close()
+        assert later.time_s > s.time_s
+        assert np.abs(later.effector_xy - s.effector_xy).max() < 1e-4
+        assert np.abs(later.block_xy - s.block_xy).max() < 1e-4
+    with pytest.raises(LtdataError, match="start_delay_substeps"):
+        evaluate(EvalConfig(episodes=1, start_delay_substeps=-1))
 
 
 def test_noisy_demonstrations_are_skipped_with_the_reason(dataset):
