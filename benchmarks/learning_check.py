@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import time
 from pathlib import Path
@@ -36,7 +37,8 @@ def train_config(args: argparse.Namespace, cache: Path):
     docs/train.md); --gpu: the paper's LAVA at 180x320 with bf16, channels_last and compile."""
     from ltdata.policy.train import TrainConfig
 
-    cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, val_every=max(args.steps // 10, 50),
+    cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
+                      val_every=max(args.steps // 10, 50),
                       checkpoint_every=args.steps, log_every=25, tensorboard=False,
                       time_budget_s=args.minutes * 60, device="cuda" if args.gpu else "cpu")
     if not args.gpu:
@@ -50,9 +52,16 @@ def train_config(args: argparse.Namespace, cache: Path):
     else:
         cfg.loader.num_workers = 8
     cfg.loader.cache_dir = str(cache)
+    cfg.loader.augment = args.augment
     cfg.sim_eval.every, cfg.sim_eval.families = args.eval_every, [FAMILY]
     cfg.sim_eval.episodes, cfg.sim_eval.workers, cfg.sim_eval.block_set = 10, args.workers, BLOCK_SET
     return cfg
+
+
+def cpu_minutes() -> float:
+    """CPU minutes of this process and its finished children (collection, loader and eval workers)."""
+    use = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    return sum(u.ru_utime + u.ru_stime for u in use) / 60
 
 
 def main() -> None:
@@ -68,6 +77,9 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=60.0, help="training wall-clock budget")
     ap.add_argument("--steps", type=int, default=1_000_000, help="step cap (the budget usually ends training first)")
     ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=1e-3, help="Adam's rate (the paper's 1e-3)")
+    ap.add_argument("--warmup-steps", type=int, default=0, help="linear warm-up of the rate over these steps")
+    ap.add_argument("--no-augment", dest="augment", action="store_false", help="train without crop and colour jitter")
     ap.add_argument("--episodes", type=int, default=300, help="oracle demonstrations to collect")
     ap.add_argument("--eval-episodes", type=int, default=50, help="held-out evaluation episodes per policy")
     ap.add_argument("--eval-every", type=int, default=1000, help="in-simulator evaluation during training (0 = off)")
@@ -88,11 +100,12 @@ def main() -> None:
     cfg = OracleCollectConfig((FAMILY,), args.episodes, recorder=CollectConfig(block_set=BLOCK_SET, seed=COLLECT_SEED))
     dataset = oracle_dataset(w, cfg, executor=ex)
     times["data_s"] = round(time.perf_counter() - t0, 1)
-    t1 = time.perf_counter()
+    t1, cpu1 = time.perf_counter(), cpu_minutes()
     run = train(dataset, w / "train", train_config(args, w / "cache"), on_row=lambda r: print(
         f"step {r['step']} loss {r['train_loss']:.4f} {r.get('samples_per_s', 0):.0f} samples/s", flush=True)
         if "train_loss" in r and r["step"] % 250 == 0 else None)
     times["train_s"] = round(time.perf_counter() - t1, 1)
+    times["train_cpu_minutes"] = round(cpu_minutes() - cpu1, 1)  # the trainer, its loader and in-training evals
     evaluate_and_report(args, run.checkpoint, run.out, times)
 
 

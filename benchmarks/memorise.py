@@ -8,7 +8,7 @@ loss is small or the step budget is spent) -> `ltdata eval` of the checkpoint on
 The trainer holds the last episode out as its validation split; it is evaluated too, apart.
 Target: >= 75 % success from the training seeds within the 10-minute budget.
 
-    python benchmarks/memorise.py [--quick] [--episodes 6] [--steps 1500] [--stop-loss 0.003] [--image-size 64x36]
+    python benchmarks/memorise.py [--quick] [--episodes 6] [--steps 1500] [--stop-loss 0.003] [--image-size 96x54]
                                   [--channels 8,16,32,64] [--d-model 64] [--lr-schedule constant|cosine]
                                   [--action-noise 0.003 --rollouts 4] [--workdir bench_out/memorise]
 
@@ -97,7 +97,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=6, help="oracle episodes (the last is the validation split)")
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--image-size", default="64x36", help="WIDTHxHEIGHT")
+    ap.add_argument("--image-size", default="96x54", help="WIDTHxHEIGHT")
     ap.add_argument("--channels", default="8,16,32,64", help="conv pyramid widths (the paper: 32,64,128,256)")
     ap.add_argument("--d-model", type=int, default=64, help="token width (the paper: 128)")
     ap.add_argument("--token-levels", default="2,3,4", help="pyramid levels made visual tokens (the paper: 2,3,4)")
