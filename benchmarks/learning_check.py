@@ -18,13 +18,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table  # noqa: E402
+from _common import cpu_minutes, print_table  # noqa: E402
 
 FAMILY = "block2block"
 BLOCK_SET = "BLOCK_4"
@@ -57,11 +56,6 @@ def train_config(args: argparse.Namespace, cache: Path):
     cfg.sim_eval.episodes, cfg.sim_eval.workers, cfg.sim_eval.block_set = 10, args.workers, BLOCK_SET
     return cfg
 
-
-def cpu_minutes() -> float:
-    """CPU minutes of this process and its finished children (collection, loader and eval workers)."""
-    use = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
-    return sum(u.ru_utime + u.ru_stime for u in use) / 60
 
 
 def main() -> None:

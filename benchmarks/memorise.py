@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import shutil
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_table  # noqa: E402
+from _common import cpu_minutes, print_table  # noqa: E402
 
 TARGET = 0.75
 SEED = 0
@@ -81,11 +80,6 @@ def eval_indices(dataset: Path) -> tuple[list[int], list[int]]:
     seen = {index[e.index] for e in train}
     return sorted(seen), sorted({index[e.index] for e in val} - seen)
 
-
-def cpu_minutes() -> float:
-    """CPU minutes of this process and its finished children: what the work cost on a shared machine."""
-    use = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
-    return sum(u.ru_utime + u.ru_stime for u in use) / 60
 
 
 def main() -> None:
@@ -151,16 +145,16 @@ def main() -> None:
                                   control_rate_hz=meta["control_rate_hz"], start_delay_substeps=delay))
         return [e.success for e in rep.episodes]
 
-    wins: list[bool] = []
+    wins_by: dict[str, list[bool]] = {}
     for name, policy in (("random", "random"), ("oracle", "oracle"), ("lava", str(checkpoint))):
-        wins = wins_of(policy)
+        wins = wins_by[name] = wins_of(policy)
         success[name] = (sum(wins[i] for i in train_idx) / len(train_idx), [wins[i] for i in val_idx])
         rows.append((name, f"{success[name][0]:.0%} ({sum(wins[i] for i in train_idx)}/{len(train_idx)})",
                      " ".join("yes" if v else "no" for v in success[name][1]) or "-"))
     t_eval = time.perf_counter() - t2
     total, cpu_min = time.perf_counter() - t0, cpu_minutes()  # the check's budget: data, training, evaluation
     delays = [int(d) for d in args.delays.split(",") if d.strip()]
-    by_delay = {d: [(wins_of(str(checkpoint), d) if d else wins)[i] for i in train_idx] for d in delays}  # 0: lava's
+    by_delay = {d: [(wins_of(str(checkpoint), d) if d else wins_by["lava"])[i] for i in train_idx] for d in delays}
     metrics = [json.loads(x) for x in (w / "train" / "metrics.jsonl").read_text().splitlines() if x.strip()]
     losses = [r["train_loss"] for r in metrics if r.get("train_loss") is not None]
     print_table(f"memorisation: {len(train_idx)} training seeds (+{len(val_idx)} held out), {meta['step']} steps at "
