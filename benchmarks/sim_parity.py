@@ -1,6 +1,6 @@
 """ltdata's simulator next to the public Language-Table environment, on the same layouts.
 
-The public env runs in its own venv, in a subprocess (`sim_parity_public.py`, JSON lines over
+The public env runs in its own venv, in a subprocess (`_sim_parity_public.py`, JSON lines over
 stdin/stdout), so this process never imports it. Reported, with targets:
 - render PSNR of the same layout (public reset -> the same block poses, arm joints and effector pose
   in ltdata): median >= 30 dB, min >= 25 dB over >= 50 layouts;
@@ -45,7 +45,7 @@ from ltdata.sim.render import ReferenceRenderer  # noqa: E402
 from ltdata.sim.state import Layout  # noqa: E402
 from ltdata.sim.tasks import inside_bounds  # noqa: E402
 
-WORKER = Path(__file__).resolve().parent / "sim_parity_public.py"
+WORKER = Path(__file__).resolve().parent / "_sim_parity_public.py"
 BOUNDED = ("block2relativelocation", "block2blockrelativelocation", "separate")
 # The public blocks are meshes with y up, turned up by a quarter turn about x; ours have z up.
 _UPRIGHT_INV = (-np.sqrt(0.5), 0.0, 0.0, np.sqrt(0.5))

@@ -2,7 +2,7 @@
 
 An instruction grammar is written once as a function of a chooser (`.choice(options)`): given a
 `Picker` it samples one sentence, and `exhaust` enumerates every sentence it can produce by
-walking all branches of its choices. Standard library only: `benchmarks/sim_parity_public.py`
+walking all branches of its choices. Standard library only: `benchmarks/_sim_parity_public.py`
 loads this file by path to exhaust the public env's samplers the same way.
 """
 

@@ -1,8 +1,10 @@
 """The public Language-Table side of `benchmarks/sim_parity.py`, run with the public env's own venv.
 
 It imports only numpy and the public `language_table` package (never ltdata), and answers one
-JSON request per stdin line with one JSON line on the protocol stream. C code inside PyBullet
-prints to fd 1, so the protocol gets a private copy of stdout and fd 1 is pointed at stderr.
+JSON request per stdin line with one JSON line on the protocol stream. C code inside PyBullet prints
+to fd 1, so the protocol gets a private copy of stdout and fd 1 is pointed at stderr. A protocol
+worker, not a benchmark (hence the leading underscore, as `_common.py`): the summary JSON line with
+`met` is sim_parity.py's.
 
 Requests ({"cmd": ...}):
 - "init": family, block_mode, seed, render -> builds the env (rendering off replaces the camera
