@@ -108,6 +108,11 @@ class SyncConfig:
     control_rate_hz: float = 5.0
     frame_choice: Literal["latest", "nearest"] = "latest"
     frame_tolerance_s: float = 0.0  # 0 = two camera frame periods: one dropped frame is not a gap
+    # "grid": ticks at multiples of the control period on the robot clock (a simulator's own control
+    # ticks); "robust": the grid shifted by under a frame period so that ticks sit farthest from where
+    # the frame choice flips (midway between captures for "latest"), where latency errors and capture
+    # jitter below half a frame period cannot change a tick's frame
+    tick_phase: Literal["grid", "robust"] = "grid"
     min_run_steps: int = 1
 
 

@@ -172,6 +172,7 @@ def _align_episode(raw: RawEpisode, ep: EpisodeInput, latencies: dict[str, Laten
         frame_tolerance_ns=tol,
         robot_gap_ns=int(pipeline.robot_log.gap_tolerance_s * NS_PER_S),
         min_run_steps=pipeline.sync.min_run_steps,
+        tick_phase=pipeline.sync.tick_phase,
     )
     if aligned.n_steps == 0:
         raise RejectError(STAGE, str(raw.manifest_path), "", Reason.TOO_SHORT,
@@ -237,6 +238,7 @@ def _episode_meta(task: SyncTask, synced: SyncedEpisode, fp: str) -> dict[str, A
         "raw_dir": str(task.episode_dir),
         "fingerprint": fp,
         "control_rate_hz": task.pipeline.sync.control_rate_hz,
+        "tick_shift_ns": aligned.tick_shift_ns,
         "metadata": raw.metadata(),
         "primary_camera": raw.primary_camera.name,
         "robot_log": {"path": str(robot.path), "rows": int(robot.time_ns.size), "time_unit": robot.unit,

@@ -1,10 +1,12 @@
 """Pseudo-synchronous steps: the tick grid, frame choice, interpolation, actions and runs.
 
 The exact rules are in docs/sync.md. In short: ticks every control period over the range every
-stream covers, anchored at ``ceil(start / period) * period``; each tick takes the latest frame
-captured at or before it (or the nearest); measured state is interpolated linearly, the commanded
-target is held (zero-order); action k = target(t[k+1]) - target(t[k]); a tick whose frame is too
-far or whose robot rows are too far apart ends a run, and nothing is interpolated across it.
+stream covers, anchored at ``ceil(start / period) * period`` (with ``tick_phase = "robust"``, shifted
+by under a frame period to sit farthest from where the frame choice flips: ``robust_shift``); each
+tick takes the latest frame captured at or before it (or the nearest); measured state is interpolated
+linearly, the commanded target is held (zero-order); action k = target(t[k+1]) - target(t[k]); a tick
+whose frame is too far or whose robot rows are too far apart ends a run, and nothing is interpolated
+across it.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ class Aligned:
     offset_ns: dict[str, np.ndarray]  # tick - capture
     grid_ticks: int
     dropped: list[Dropped] = field(default_factory=list)
+    tick_shift_ns: int = 0  # the grid's shift from multiples of the control period
 
     @property
     def n_steps(self) -> int:
@@ -73,6 +76,37 @@ def tick_grid(start_ns: int, end_ns: int, period_ns: int) -> np.ndarray:
         return np.zeros(0, np.int64)
     n = (end_ns - t0) // period_ns + 1
     return t0 + np.arange(n, dtype=np.int64) * period_ns
+
+
+def robust_shift(cameras: list[CameraTiming], start_ns: int, end_ns: int, period_ns: int, frame_choice: str,
+                 step_ns: int = 500_000) -> int:
+    """The grid shift (0 <= shift < the longest frame period) whose ticks sit farthest from where the frame
+    choice flips: the captures for "latest", the midpoints between them for "nearest" (scored by the 10th
+    percentile of each tick's distance to the nearest such boundary, for the worst camera).
+
+    A tick half a period from every boundary keeps its frame under any latency error or capture jitter
+    below half a frame period; a tick near one flips frame on a fraction of a millisecond of either."""
+    bounds = [_boundaries(c.capture_ns, frame_choice) for c in cameras if c.capture_ns.size > 2]
+    if not bounds:
+        return 0
+    longest = max(int(np.median(np.diff(b))) for b in bounds)
+    shifts = np.arange(0, min(longest, period_ns), step_ns, dtype=np.int64)
+    base = tick_grid(start_ns, end_ns - int(shifts[-1]), period_ns)  # every candidate's ticks stay in range
+    if base.size == 0:
+        return 0
+    ticks = base[None, :] + shifts[:, None]  # (candidates, ticks)
+    tenth = ticks.shape[1] // 10
+    margin = np.min([np.partition(_distance(b, ticks), tenth, axis=1)[:, tenth] for b in bounds], axis=0)
+    return int(shifts[int(np.argmax(margin))])
+
+
+def _boundaries(capture_ns: np.ndarray, frame_choice: str) -> np.ndarray:
+    return capture_ns if frame_choice == "latest" else capture_ns[:-1] + np.diff(capture_ns) // 2
+
+
+def _distance(bounds: np.ndarray, ticks: np.ndarray) -> np.ndarray:
+    nxt = np.clip(np.searchsorted(bounds, ticks), 1, bounds.size - 1)
+    return np.minimum(np.abs(ticks - bounds[nxt - 1]), np.abs(bounds[nxt] - ticks))
 
 
 def choose_frames(capture_ns: np.ndarray, ticks: np.ndarray, rule: str) -> np.ndarray:
@@ -122,12 +156,15 @@ class _Picks:
     ok: np.ndarray  # every camera has a frame within the tolerance
 
 
-def _shared_ticks(streams: StreamTiming, period_ns: int, frame_tolerance_ns: int) -> np.ndarray:
-    """The grid over the time every stream covers (a camera counts until its last capture + tolerance)."""
+def _shared_ticks(streams: StreamTiming, period_ns: int, frame_tolerance_ns: int, tick_phase: str,
+                  frame_choice: str) -> tuple[np.ndarray, int]:
+    """The grid over the time every stream covers (a camera counts until its last capture + tolerance),
+    and its shift (none for "grid"; `robust_shift` for "robust")."""
     t_r = streams.robot_ns
     start = max([int(t_r[0])] + [int(c.capture_ns[0]) for c in streams.cameras])
     end = min([int(t_r[-1])] + [int(c.capture_ns[-1]) + frame_tolerance_ns for c in streams.cameras])
-    return tick_grid(start, end, period_ns)
+    shift = robust_shift(streams.cameras, start, end, period_ns, frame_choice) if tick_phase == "robust" else 0
+    return tick_grid(start - shift, end - shift, period_ns) + shift, shift
 
 
 def _pick_frames(cameras: list[CameraTiming], ticks: np.ndarray, rule: str, tolerance_ns: int) -> _Picks:
@@ -193,9 +230,10 @@ def align(
     frame_tolerance_ns: int,
     robot_gap_ns: int,
     min_run_steps: int = 1,
+    tick_phase: str = "grid",
 ) -> Aligned:
     """The steps of one episode: grid, frames, robot-log gaps, runs, then state and actions of the valid ticks."""
-    ticks = _shared_ticks(streams, period_ns, frame_tolerance_ns)
+    ticks, shift = _shared_ticks(streams, period_ns, frame_tolerance_ns, tick_phase, frame_choice)
     if ticks.size < 2:
         return _empty(streams, ticks.size)
     t_r = streams.robot_ns
@@ -225,4 +263,5 @@ def align(
         offset_ns={k: v[valid] for k, v in picks.offsets.items()},
         grid_ticks=int(ticks.size),
         dropped=dropped,
+        tick_shift_ns=shift,
     )

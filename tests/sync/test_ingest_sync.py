@@ -27,8 +27,10 @@ def test_configured_latency_matches_truth(raw_corpus, tmp_path):
         eid = ep_dir.name
         steps = store.steps(eid)
         ticks = steps.column("time_ns").to_numpy()
-        # ticks on the 5 Hz grid
-        assert np.all(ticks % pipe.control_period_ns == 0)
+        # ticks on the 5 Hz grid, shifted (real pipeline: tick_phase "robust") by under a frame period
+        shift = store.episode_meta(eid)["tick_shift_ns"]
+        assert 0 <= shift < 1e9 / pipe.camera.rate_hz
+        assert np.all((ticks - shift) % pipe.control_period_ns == 0)
         frame = steps.column(schema.frame_index_col("main")).to_numpy()
         wrong = ~frame_ok(truth.capture_ns, ticks, frame)
         assert not wrong.any(), f"{eid}: {wrong.sum()} ticks picked the wrong frame"
