@@ -47,6 +47,7 @@ def train_config(args: argparse.Namespace, cache: Path):
         m.d_model = m.ffn_dim = 64
         m.fusion_layers = 2
         m.head_width, m.head_bottleneck = 256, 64
+        m.history = args.history
         cfg.loader.num_workers = 1
     else:
         cfg.loader.num_workers = 8
@@ -73,6 +74,8 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--lr", type=float, default=1e-3, help="Adam's rate (the paper's 1e-3)")
     ap.add_argument("--warmup-steps", type=int, default=0, help="linear warm-up of the rate over these steps")
+    ap.add_argument("--history", type=int, default=4, help="frames per sample on the CPU (the paper's 4; the GPU "
+                    "run keeps 4)")
     ap.add_argument("--no-augment", dest="augment", action="store_false", help="train without crop and colour jitter")
     ap.add_argument("--episodes", type=int, default=300, help="oracle demonstrations to collect")
     ap.add_argument("--eval-episodes", type=int, default=50, help="held-out evaluation episodes per policy")

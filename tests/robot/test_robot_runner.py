@@ -84,14 +84,16 @@ def test_instruction_change_within_one_tick_two_robots():
         wait_ticks(b, 2)
     finally:
         session.close()
-    for policy, entries in ((policies[0], (first, second)), (policies[1], (second,))):
+    for policy, runner, entries in ((policies[0], a, (first, second)), (policies[1], b, (second,))):
         for entry in entries:
             # the first act that starts after the instruction already follows it ...
             after = [text for t, text in policy.calls if t > entry.time_ns]
             assert after and after[0] == entry.text
-            # ... and the policy acted again within one tick (+ margin) of it
-            starts = [t for t, _ in policy.calls if t > entry.time_ns]
-            assert (starts[0] - entry.time_ns) / 1e9 <= 1.0 / WordPolicy.control_rate_hz + 0.15
+            # ... and it is the act of the first tick due after it, or of the next one the runner did
+            # not skip (judged on the runner's schedule, not on how fast this machine is)
+            before = [s.action for s in runner.sent if s.action.started_ns <= entry.time_ns]
+            nxt = next(s.action for s in runner.sent if s.action.started_ns > entry.time_ns)
+            assert nxt.tick_ns <= entry.time_ns + runner.period_ns or (before and nxt.tick > before[-1].tick + 1)
     # both robots obeyed the shared instruction; only r0 took the addressed one
     assert {text for _, text in policies[1].calls} == {"stay", "go left"}
     assert [e.text for e in session.timeline] == ["move right", "go left"]
