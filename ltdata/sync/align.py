@@ -91,8 +91,8 @@ def robust_shift(cameras: list[CameraTiming], start_ns: int, end_ns: int, period
         return 0
     longest = max(int(np.median(np.diff(b))) for b in bounds)
     shifts = np.arange(0, min(longest, period_ns), step_ns, dtype=np.int64)
-    base = tick_grid(start_ns, end_ns - int(shifts[-1]), period_ns)  # every candidate's ticks stay in range
-    if base.size == 0:
+    base = tick_grid(start_ns, end_ns - int(shifts[-1]), period_ns) if shifts.size else shifts
+    if base.size == 0:  # no candidate, or no tick that every candidate keeps in range
         return 0
     ticks = base[None, :] + shifts[:, None]  # (candidates, ticks)
     tenth = ticks.shape[1] // 10

@@ -51,6 +51,15 @@ def test_nearest_ticks_sit_on_captures():
     assert _distance_to_captures(cap, ticks).max() <= 600_000  # farthest from the midpoints is at a capture
 
 
+def test_too_few_frames_or_ticks_leave_the_grid_unshifted():
+    one = [CameraTiming("cam", np.array([0, FRAME], np.int64))]
+    assert robust_shift(one, 0, 10 * PERIOD, PERIOD, "latest") == 0  # no frame period to place ticks in
+    stacked = [CameraTiming("cam", np.zeros(5, np.int64))]  # every frame at one time: a period of 0
+    assert robust_shift(stacked, 0, 10 * PERIOD, PERIOD, "latest") == 0
+    cap = _captures(0, seconds=0.1)
+    assert robust_shift([CameraTiming("cam", cap)], int(cap[0]), int(cap[0]) + 1000, PERIOD, "latest") == 0
+
+
 def test_grid_is_unshifted_by_default():
     cap = _captures(int(0.8e6))
     aligned = align(_streams(cap), PERIOD, frame_tolerance_ns=2 * FRAME, robot_gap_ns=50_000_000)
