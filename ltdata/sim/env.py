@@ -202,7 +202,8 @@ class LanguageTableEnv(gym.Env):
     # --- gym API -------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """options: "family" (overrides the config's), "condition" (a Condition to pose), "layout"
-        (a Layout to restore instead of drawing one), "instruction" (free play's text)."""
+        (a Layout to restore instead of drawing one), "instruction" (free play's text), "lead_in_substeps"
+        (uncommanded physics substeps after the reset, before the first observation is rendered)."""
         super().reset(seed=seed)
         options = options or {}
         if seed is not None:
@@ -224,6 +225,8 @@ class LanguageTableEnv(gym.Env):
         self._time_s = 0.0
         self._goal_steps = 0
         self.instruction = self.task.instruction if self.task else options.get("instruction", "")
+        for _ in range(options.get("lead_in_substeps", 0)):
+            self.substep()
         return self.observation(), self._info()
 
     def _pose(self, condition: Condition) -> Task:

@@ -206,10 +206,8 @@ def start_episode(env: LanguageTableEnv, seed: int, family: str, delay_substeps:
     """Reset to the seeded episode and let the world run the lead-in an oracle demonstration of that seed
     records before its first command (`C.lead_in_substeps`), `delay_substeps` more (a robustness check's
     perturbation); the observation the policy starts from."""
-    env.reset(seed=seed, options={"family": family})
-    for _ in range(C.lead_in_substeps(env.control_rate_hz) + delay_substeps):
-        env.substep()
-    return env.observation()
+    lead_in = C.lead_in_substeps(env.control_rate_hz) + delay_substeps
+    return env.reset(seed=seed, options={"family": family, "lead_in_substeps": lead_in})[0]
 
 
 @task_resources(num_cpus=1, memory_mb=1024)  # one env and one policy, batch-1 inference (docs/scale.md)
