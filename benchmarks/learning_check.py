@@ -58,7 +58,6 @@ def train_config(args: argparse.Namespace, cache: Path):
     return cfg
 
 
-
 def main() -> None:
     from ltdata.executor import LocalExecutor
     from ltdata.policy.train import train

@@ -81,7 +81,6 @@ def eval_indices(dataset: Path) -> tuple[list[int], list[int]]:
     return sorted(seen), sorted({index[e.index] for e in val} - seen)
 
 
-
 def main() -> None:
     from ltdata.policy.train import train
     from ltdata.sim.evaluate import EvalConfig, evaluate
